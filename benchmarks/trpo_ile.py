@@ -4,7 +4,9 @@ For each trial (a fresh placement and demonstrations from its seed) both chains 
 same demonstrations: PolicyWalk + ExactSolver and PolicyWalk + TRPOSolver, 2 chains each,
 the same number of iterations. Printed per setting: the mean ILE (p = 1, under the true
 reward) of the exact optimal policy for each chain's posterior-mean reward, the ILE of the
-TRPO policy itself, and the ratio TRPO / exact. Target (TRPO issue): within 25%.
+TRPO policy itself (a cold TRPO solve for the TRPO chain's posterior-mean reward, its value
+under the true reward estimated with 20,000 Monte Carlo samples per state), and the ratio
+TRPO / exact. Target (TRPO issue): within 25%.
 
 Run: ``python benchmarks/trpo_ile.py [--trials 10] [--warmup 100] [--samples 400]``.
 """
@@ -59,6 +61,9 @@ def main():
         rows = []
         t0 = time.perf_counter()
         for trial in range(args.trials):
+            # every trial compiles its own chains (the problem is a constant of the program):
+            # drop them, or the process runs out of memory maps after some 60 chains
+            jax.clear_caches()
             world = objectworld.thesis(setting=setting, seed=trial)
             demos = world.demonstrations(jax.random.key(1000 + trial))
             key = jax.random.key(2000 + trial)
@@ -69,8 +74,13 @@ def main():
             ile_exact = ile(p, r_true, np.asarray(exact.get_samples()["reward"]).mean(0))
             ile_trpo = ile(p, r_true, np.asarray(trpo.get_samples()["reward"]).mean(0))
             v_star = policy_value(p, r_true, optimal_policy(p, r_true))
-            last = jax.tree.map(lambda x: x[-1], trpo.last_state.solver_state)  # chain 2
-            v_trpo = trpo_policy_value(p, r_true, last)
+            # the TRPO learner's own policy: a cold TRPO solve for the TRPO chain's
+            # posterior-mean reward, valued under the true reward (20,000 samples per state)
+            r_mean = np.asarray(trpo.get_samples()["reward"], float).mean(0)
+            solved = trpo_solver.solve(p, r_mean, seed=3000 + trial)
+            v_trpo = trpo_policy_value(p, r_true, solved.params, simulator=world.simulator,
+                                       rng=np.random.default_rng(trial), config=config,
+                                       num_samples=20000)  # fmt: skip
             ile_policy = float(np.abs(v_star - v_trpo).sum())
             calls = int(np.asarray(trpo.get_extra_fields()["solver_called"]).sum())
             rows.append((ile_exact, ile_trpo, ile_policy, calls))
@@ -80,10 +90,12 @@ def main():
                 flush=True,
             )
         r = np.asarray(rows)
+        med = np.median(r, axis=0)
         print(
             f"setting {setting}: mean ILE exact {r[:, 0].mean():.3f} | TRPO chain "
             f"{r[:, 1].mean():.3f} (ratio {r[:, 1].mean() / r[:, 0].mean():.2f}) | TRPO policy "
-            f"{r[:, 2].mean():.3f} | wall {time.perf_counter() - t0:.0f} s",
+            f"{r[:, 2].mean():.3f} | medians {med[0]:.3f} / {med[1]:.3f} / {med[2]:.3f} | "
+            f"re-solves per trial {r[:, 3].mean():.0f} | wall {time.perf_counter() - t0:.0f} s",
             flush=True,
         )
 

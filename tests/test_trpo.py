@@ -10,6 +10,7 @@ import torch
 from numpyro.infer import MCMC
 
 from birl.inference import PolicyWalk, random_walk_candidates
+from birl.inference import trpo_kernel as tk
 from birl.inference.trpo import (
     TRPOConfig,
     TRPODivergenceError,
@@ -18,9 +19,12 @@ from birl.inference.trpo import (
     conjugate_gradient,
     fisher_vector_product,
     gae,
+    gaussian_fisher_product,
     gaussian_kl,
+    mlp_jacobian,
     trpo_policy_value,
     trpo_solve,
+    trpo_step,
 )
 from birl.inference.trpo_kernel import (
     coupled_rows,
@@ -178,6 +182,49 @@ def test_fisher_vector_product_equals_analytic_fisher(rng):
     for _ in range(3):
         v = torch.tensor(rng.normal(size=n_params))
         np.testing.assert_allclose(fvp(v) - 0.1 * v, fisher @ v, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+def test_analytic_jacobian_fisher_and_gradient_match_autograd(rng, activation):
+    # The fast path of trpo_step (per-state Jacobian, Gauss–Newton Fisher product, analytic
+    # policy gradient) against double backprop of the mean KL and autograd of the surrogate.
+    cfg = TRPOConfig(hidden_sizes=(5, 3), activation=activation)
+    act = torch.tanh if activation == "tanh" else torch.relu
+    x = torch.tensor(rng.normal(size=(6, 2)))
+    theta = torch.tensor(rng.normal(size=num_parameters(2, cfg.hidden_sizes)) * 0.8)
+    theta[-1] = 0.2
+    mean, jac = mlp_jacobian(theta, x, cfg.hidden_sizes, activation)
+    auto = torch.autograd.functional.jacobian(
+        lambda th: mlp_forward(th, x, cfg.hidden_sizes, act), theta
+    )
+    np.testing.assert_allclose(mean, mlp_forward(theta, x, cfg.hidden_sizes, act), rtol=1e-12)
+    np.testing.assert_allclose(jac, auto, rtol=1e-10, atol=1e-12)
+    states = torch.tensor(rng.integers(0, 6, size=40))
+    w = torch.bincount(states, minlength=6).to(torch.float64) / 40
+
+    def mean_kl(th):
+        return w @ gaussian_kl(mean.detach(), theta[-1], mlp_forward(th, x, cfg.hidden_sizes, act),
+                               th[-1])  # fmt: skip
+
+    fast = gaussian_fisher_product(jac, w, theta[-1], damping=0.1)
+    slow = fisher_vector_product(mean_kl, theta, damping=0.1)
+    for _ in range(3):
+        v = torch.tensor(rng.normal(size=theta.numel()))
+        np.testing.assert_allclose(fast(v), slow(v), rtol=1e-9, atol=1e-12)
+    # one trpo_step's gradient is the surrogate's autograd gradient: a step along it with a
+    # tiny KL bound must raise the surrogate by about g·step
+    u = torch.tensor(rng.normal(size=40))
+    adv = torch.tensor(rng.normal(size=40))
+    logp_old = -0.5 * ((u - mean[states]) / torch.exp(theta[-1])) ** 2 - theta[-1]
+    th = theta.clone().requires_grad_(True)
+    logp = -0.5 * ((u - mlp_forward(th, x, cfg.hidden_sizes, act)[states]) / torch.exp(th[-1])) ** 2
+    (g_auto,) = torch.autograd.grad(torch.mean(torch.exp(logp - th[-1] - logp_old) * adv), th)
+    tiny = TRPOConfig(hidden_sizes=(5, 3), activation=activation, max_kl=1e-8, cg_iters=40)
+    new, accepted, _, gain, expected, k = trpo_step(theta, x, states.numpy(), u, adv, tiny)
+    step = new - theta
+    assert accepted
+    assert float(g_auto @ step) == pytest.approx(gain, rel=1e-2)
+    assert float(g_auto @ step) == pytest.approx(expected, rel=1e-9)
 
 
 def test_conjugate_gradient_solves_spd_system(rng):
@@ -379,6 +426,83 @@ def test_propose_resolves_only_when_stale(small):
     assert bool(info.solver_called) and int(info.num_switches) >= 1
     assert not np.array_equal(new.params, st.params)
     np.testing.assert_array_equal(new.params, again.params)  # same key → same re-solve
+
+
+def test_improvement_targets_pick_the_best_candidate_where_it_leads(small):
+    problem, sim, reward = small
+    cfg = TRPOConfig(**TINY)
+    solver = TRPOSolver(sim, config=cfg)
+    r = jnp.asarray(reward, jnp.float32)
+    st = solver.init(problem, r, jax.random.key(0))
+    # make lifted candidate 3 lead by 1 at state 5, and nothing lead anywhere else
+    future = jnp.full_like(st.future, -10.0).at[5, 3].set(st.value[5] - r[5] + 1.0)
+    forced = st._replace(future=future, walk_future=jnp.full_like(st.walk_future, -10.0))
+    targets = np.asarray(tk.improvement_targets(problem, forced, r, cfg))
+    assert np.isnan(np.delete(targets, 5)).all()
+    assert targets[5] == pytest.approx(float(problem.means[3]))
+    # a random-walk site leading by more wins over the lifted one: its mean is start + h·o
+    c = 0  # offset −r
+    walk = forced.walk_future.at[5, c].set(st.value[5] - r[5] + 2.0)
+    targets = np.asarray(tk.improvement_targets(problem, forced._replace(walk_future=walk), r, cfg))
+    expected = problem.action_space.wrap(
+        float(st.walk_start[5]) - cfg.walk_step_size * walk_reach(cfg.walk_steps)
+    )
+    assert targets[5] == pytest.approx(float(expected), abs=1e-5)
+
+
+def test_improvement_step_moves_only_the_targeted_states(small):
+    problem, sim, reward = small
+    cfg = TRPOConfig(**TINY | dict(improve_fit_iterations=10))
+    cold = trpo_solve(problem, sim, reward, config=cfg, seed=0)
+    before, _ = policy_means(problem, cold.params, cfg)
+    targets = np.full(9, np.nan)
+    targets[4] = problem.action_space.wrap(before[4] + 2.0)  # turn state 4 by 2 rad
+    moved = trpo_solve(problem, sim, reward, config=cfg, seed=1, params=cold.params,
+                       iterations=0, targets=targets)  # fmt: skip
+    after, _ = policy_means(problem, moved.params, cfg)
+    turn = np.angle(np.exp(1j * (after - before)))
+    assert abs(turn[4] - 2.0) < 0.1
+    assert np.abs(np.delete(turn, 4)).max() < 0.1
+    assert moved.params[-1] == cold.params[-1]  # the std is not part of the fit
+    # NaN everywhere: nothing to improve, the parameters are untouched
+    same = trpo_solve(problem, sim, reward, config=cfg, seed=1, params=cold.params,
+                      iterations=0, targets=np.full(9, np.nan))  # fmt: skip
+    np.testing.assert_array_equal(same.params, cold.params)
+
+
+@pytest.mark.slow
+def test_chain_policy_tracks_the_lifted_optimum():
+    # Inside a chain the reward keeps moving; with the improvement step every warm re-solve
+    # starts from the greedy policy over the candidates, so the Gaussian policy stays close to
+    # the lifted MDP's optimum for the chain's current reward. Without it, 8 trust-region
+    # iterations per re-solve cannot follow an optimal action that jumps: on this instance
+    # the policy's V was 2–10 below V* in every state (measured), against ≲ 0.3 with it.
+    from birl.domains import objectworld
+
+    world = objectworld.thesis(setting=1, seed=1)
+    problem = world.problem
+    demos = world.demonstrations(jax.random.key(1001))
+    args, kw = (problem, demos), dict(prior="uniform", r_max=1.0, alpha=5.0)
+    gaps = {}
+    for improve in (True, False):
+        cfg = TRPOConfig(batch_size=2000, cold_iterations=60, warm_iterations=8,
+                         warm_improvement=improve)  # fmt: skip
+        kernel = PolicyWalk(birl_model, solver=TRPOSolver(world.simulator, config=cfg),
+                            step_size=0.1)  # fmt: skip
+        state = kernel.init(jax.random.key(5), 0, None, args, kw)
+
+        @jax.jit
+        def run(st, kernel=kernel):
+            return jax.lax.fori_loop(0, 250, lambda _, s: kernel.sample(s, args, kw), st)
+
+        gaps[improve] = []
+        for _ in range(2):
+            state = run(state)
+            r = np.asarray(state.z["reward"], float)
+            v_star = np.asarray(policy_iteration(problem, r)[1])
+            gaps[improve].append(float(np.mean(v_star - np.asarray(state.solver_state.value))))
+    assert max(gaps[True]) < 0.5, gaps
+    assert min(gaps[False]) > 1.0, gaps
 
 
 @pytest.mark.slow

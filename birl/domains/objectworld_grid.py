@@ -52,8 +52,10 @@ def clamp_step(n: int, states, dx, dy) -> np.ndarray:
     against ``dx`` and ``dy``.
     """
     states = np.asarray(states)
-    x = np.clip(states % n + dx, 0, n - 1)
-    y = np.clip(states // n + dy, 0, n - 1)
+    # np.minimum/np.maximum rather than np.clip: the same result, without np.clip's per-call
+    # overhead (this runs once per simulator step on small batches)
+    x = np.minimum(np.maximum(states % n + dx, 0), n - 1)
+    y = np.minimum(np.maximum(states // n + dy, 0), n - 1)
     return (y * n + x).astype(np.int64)
 
 

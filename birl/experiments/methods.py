@@ -33,8 +33,12 @@ is wide: 80 pairs for 100 states), so the table is not limited by mixing.
 (:func:`birl.models.gp_prior.fit_gp_hyperparameters`: median length scales, ``σ_f = r_max / 2``,
 per-state variance ``ε ≥ δ²``). Its prior's matrices are constants of the compiled chain, so
 every trial compiles its own (~15 s of a loaded core, against ~2–4 s of sampling).
-``birl-trpo`` runs one short chain (100 + 400 iterations, every 2nd recorded) with cut TRPO batches
-(:func:`_quick_trpo_config`): every stale proposal is a warm TRPO solve on the host.
+``birl-trpo`` runs 2 chains × (500 + 2,000) iterations, every 5th recorded, with cut TRPO
+batches (:func:`_quick_trpo_config`): every stale proposal is a warm TRPO re-solve on the host
+(its improvement step, then TRPO iterations), 10–25% of proposals. At this length the exact
+chain's mean ILE over 10 trials is within a few percent of its value at 2 × (3,000 + 12,000)
+on settings 1–2 (measured: 0.68 / 0.39 and 1.61 on setting 2), so the TRPO row compares
+like with like at a quarter of the exact row's proposals.
 """
 
 from __future__ import annotations
@@ -372,11 +376,12 @@ def _trpo_available() -> str | None:
 
 def _quick_trpo_config():
     """TRPO settings of the ``birl-trpo`` row: every stale proposal is a warm TRPO solve, so
-    the batches and iteration counts are cut (2,000 steps, 50 cold / 5 warm iterations) to
-    keep a trial to minutes; the solver's own defaults are 5,000 steps, 100 / 10."""
+    the batches and iteration counts are cut (2,000 steps, 60 cold / 8 warm iterations, as
+    ``benchmarks/trpo_ile.py``) to keep a trial to a minute; the solver's own defaults are
+    5,000 steps, 100 / 10."""
     from birl.inference.trpo_kernel import TRPOConfig
 
-    return TRPOConfig(batch_size=2000, cold_iterations=50, warm_iterations=5)
+    return TRPOConfig(batch_size=2000, cold_iterations=60, warm_iterations=8)
 
 
 def _registry():
@@ -403,10 +408,10 @@ def _registry():
             _birl,
             BIRLConfig(
                 solver="trpo",
-                num_chains=1,
-                num_warmup=100,
-                num_samples=400,
-                thinning=2,
+                num_chains=2,
+                num_warmup=500,
+                num_samples=2000,
+                thinning=5,
                 trpo=_quick_trpo_config(),
             ),
             "birl",

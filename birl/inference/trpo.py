@@ -17,8 +17,13 @@ taken modulo ``2π`` for an angle, clipped for an acceleration — never a candi
    ``Â_t = Σ_l (γλ)^l δ_{t+l}`` (truncated at the horizon), normalised to mean 0, std 1.
 2. Surrogate ``L(θ) = mean_t[π_θ(u_t|s_t) / π_old(u_t|s_t) · Â_t]`` and its gradient ``g``.
 3. Natural-gradient direction ``x ≈ (F + λI)⁻¹ g`` by ``cg_iters`` conjugate-gradient steps
-   on Fisher-vector products: ``F v = ∇_θ (∇_θ KL̄(θ_old, θ) · v)`` (double backprop of the
-   mean KL over the batch's states; no explicit Fisher).
+   on Fisher-vector products, ``F`` the Hessian of the mean KL over the batch's states at
+   ``θ_old``. For the Gaussian MLP policy ``F = Jᵀ diag(w/σ²) J + 2 e_ℓ e_ℓᵀ`` with ``J`` the
+   (S × P) Jacobian of the state means (one vectorised backward pass,
+   :func:`mlp_jacobian`), so each product is two matrix–vector products
+   (:func:`gaussian_fisher_product`); the P × P Fisher is never formed. The generic double
+   backprop ``F v = ∇_θ (∇_θ KL̄ · v)`` (:func:`fisher_vector_product`) gives the same
+   products (tested) at about 5× the cost of a whole solve on the thesis worlds.
 4. Full step ``β x`` with ``β = sqrt(2 max_kl / xᵀ(F + λI)x)``; backtracking line search
    ``θ_old + ratio^k β x``, ``k = 0..max_backtracks−1``: the first step with
    ``KL̄ ≤ max_kl`` and ``L > L(θ_old)`` is accepted, else the policy stays.
@@ -34,9 +39,16 @@ Gaussian policy stalls on plateaus — against a wall many angles give the same 
 changes have no advantage — and on the thesis Object-World 100 iterations from a random
 start left 5–30% of the optimal value. ``"random"`` keeps the plain start.
 
-**In PolicyWalk** ``init`` runs a cold solve and ``propose`` a warm one (``warm_iterations``)
-when the cached policy is stale, both on the host through ``jax.pure_callback`` with numpy
-and torch seeds derived from the kernel's key; see :mod:`birl.inference.trpo_kernel`.
+**In PolicyWalk** ``init`` runs a cold solve and ``propose`` a warm one when the cached
+policy is stale: first a policy-improvement step — at every state where a cached candidate
+beats the policy by more than ``staleness_tol`` under the proposed reward, the mean is moved
+to the best candidate's by a minimum-norm Gauss–Newton fit from ``θ``
+(``warm_improvement``, :func:`birl.inference.trpo_kernel.improvement_targets`) — then
+``warm_iterations`` TRPO iterations. (Trust-region steps alone cannot follow an optimal
+action that jumps as the reward moves: in a setting-1 chain the policy's value fell 2–10
+below the lifted optimum in every state; with the step it stays within about 0.3.) Both
+run on the host through ``jax.pure_callback`` with numpy and torch seeds derived from the
+kernel's key; see :mod:`birl.inference.trpo_kernel`.
 ``torch.set_num_threads(1)`` holds during a solve (and torch's LAPACK does its linear solves).
 """
 
@@ -77,8 +89,10 @@ __all__ = [
     "fisher_vector_product",
     "gae",
     "gaussian_kl",
+    "gaussian_fisher_product",
     "gaussian_policy_transition",
     "init_params",
+    "mlp_jacobian",
     "trpo_policy_value",
     "trpo_solve",
     "trpo_step",
@@ -197,6 +211,61 @@ def fisher_vector_product(kl_fn, theta, damping: float):
     return product
 
 
+def mlp_jacobian(theta, x, hidden_sizes, activation: str = "tanh"):
+    """``(f_θ(x), ∂f_θ(x)/∂θ)`` of the flat-parameter MLP: shapes (S,) and (S, P).
+
+    One forward and one backward pass over the states, vectorised (per-state gradients of
+    the scalar output, layer by layer: ``∂f/∂W_l = g_l ⊗ h_{l−1}``, ``∂f/∂b_l = g_l``); the
+    last column, for ``ℓ``, is zero. ``activation`` is ``"tanh"`` or ``"relu"``.
+    """
+    sizes = [x.shape[-1], *hidden_sizes, 1]
+    hs, pre, off = [x], [], 0
+    weights = []
+    for layer, (i, o) in enumerate(zip(sizes[:-1], sizes[1:])):
+        w = theta[off : off + o * i].reshape(o, i)
+        b = theta[off + o * i : off + o * i + o]
+        off += o * i + o
+        weights.append(w)
+        z = hs[-1] @ w.T + b
+        pre.append(z)
+        if layer < len(sizes) - 2:
+            hs.append(torch.tanh(z) if activation == "tanh" else torch.relu(z))
+    out = pre[-1][:, 0]
+    S, parts = x.shape[0], []
+    g = torch.ones((S, 1), dtype=theta.dtype)  # ∂f/∂z of the output layer
+    for layer in range(len(weights) - 1, -1, -1):
+        h_in = hs[layer]
+        parts.append(g)  # ∂f/∂b_l
+        parts.append((g[:, :, None] * h_in[:, None, :]).reshape(S, -1))  # ∂f/∂W_l
+        if layer:
+            g = g @ weights[layer]
+            g = g * (1.0 - hs[layer] ** 2) if activation == "tanh" else g * (pre[layer - 1] > 0)
+    parts.reverse()
+    parts.append(torch.zeros((S, 1), dtype=theta.dtype))
+    return out, torch.cat(parts, dim=1)
+
+
+def gaussian_fisher_product(jacobian, weights, log_std, damping: float):
+    """``v ↦ (F + λI) v`` for the Gaussian MLP policy, from the mean's Jacobian ``J`` (S, P).
+
+    The Hessian of the state-weighted mean KL at ``θ_old`` — the policy's Fisher — is
+    ``F = Jᵀ diag(w / σ²) J + 2 e_ℓ e_ℓᵀ`` (``σ = exp(ℓ_old)``, ``Σ w = 1``; the mean–``ℓ``
+    cross terms vanish at ``θ_old``). Each product is two matrix–vector products with ``J``;
+    ``F`` itself (P × P) is never formed. It equals :func:`fisher_vector_product` of the mean
+    KL (tested), at a fraction of the cost of double backpropagation.
+    """
+    scale = weights * torch.exp(-2.0 * log_std)
+    total = float(weights.sum())
+
+    def product(v):
+        hv = jacobian.T @ (scale * (jacobian @ v))
+        hv = hv.clone()
+        hv[-1] = hv[-1] + 2.0 * total * v[-1]
+        return hv + damping * v
+
+    return product
+
+
 def conjugate_gradient(matvec, b, iters: int, residual_tol: float = 1e-10):
     """Approximate ``A⁻¹ b`` for symmetric positive-definite ``A`` given as ``matvec``.
 
@@ -238,9 +307,11 @@ def trpo_step(theta, x, states, u, advantages, config: TRPOConfig, *, iteration:
     """
     act, hs = _activation(config), config.hidden_sizes
     idx = torch.as_tensor(states, dtype=torch.long)
-    weights = torch.bincount(idx, minlength=x.shape[0]).to(torch.float64) / idx.numel()
+    S, n = x.shape[0], idx.numel()
+    weights = torch.bincount(idx, minlength=S).to(torch.float64) / n
     with torch.no_grad():
-        mean_old, log_std_old = tk.mlp_forward(theta, x, hs, act), theta[-1]
+        mean_old, jac = mlp_jacobian(theta, x, hs, config.activation)
+        log_std_old = theta[-1]
         logp_old = gaussian_log_prob(u, mean_old[idx], log_std_old)
 
     def surrogate(th):
@@ -250,15 +321,19 @@ def trpo_step(theta, x, states, u, advantages, config: TRPOConfig, *, iteration:
     def mean_kl(th):
         return weights @ gaussian_kl(mean_old, log_std_old, tk.mlp_forward(th, x, hs, act), th[-1])
 
-    th = theta.detach().clone().requires_grad_(True)
-    loss = surrogate(th)
-    (g,) = torch.autograd.grad(loss, th)
-    if not (torch.isfinite(loss) and torch.all(torch.isfinite(g))):
-        raise _diverged(f"surrogate loss {float(loss)} or its gradient is not finite", iteration)
-    loss = float(loss.detach())
+    with torch.no_grad():
+        # ∇L at θ_old (ratios 1): mean_t Â_t ∇log π, with ∂log π/∂μ = (u − μ)/σ² through J and
+        # ∂log π/∂ℓ = z² − 1, z = (u − μ)/σ.
+        z = (u - mean_old[idx]) / torch.exp(log_std_old)
+        per_state = torch.zeros(S, dtype=torch.float64).index_add_(0, idx, advantages * z)
+        g = jac.T @ (per_state / (n * torch.exp(log_std_old)))
+        g[-1] = torch.mean(advantages * (z**2 - 1.0))
+        loss = float(surrogate(theta))
+    if not (math.isfinite(loss) and torch.all(torch.isfinite(g))):
+        raise _diverged(f"surrogate loss {loss} or its gradient is not finite", iteration)
     if float(g @ g) < 1e-24:  # nothing to improve (e.g. a constant reward)
         return theta, False, 0.0, 0.0, 0.0, 0
-    fvp = fisher_vector_product(mean_kl, theta, config.cg_damping)
+    fvp = gaussian_fisher_product(jac, weights, log_std_old, config.cg_damping)
     direction = conjugate_gradient(fvp, g, config.cg_iters)
     shs = float(direction @ fvp(direction))
     if not (math.isfinite(shs) and torch.all(torch.isfinite(direction))):
@@ -299,8 +374,10 @@ def lifted_optimal_means(problem: Problem, reward) -> np.ndarray:
     return np.asarray(problem.means, dtype=float)[policy]
 
 
-def fit_means(theta, x, problem: Problem, targets, config: TRPOConfig):
+def fit_means(theta, x, problem: Problem, targets, config: TRPOConfig, iterations=None):
     """Behaviour cloning of the policy mean onto ``targets`` (S,) by L-BFGS; ``ℓ`` unchanged.
+
+    ``iterations`` L-BFGS iterations (default ``config.init_fit_iterations``).
 
     Loss ``mean_s 1 − cos(a_s − μ*_s)`` on a circle (blind to whole turns), ``mean_s ((a_s −
     μ*_s)/w)²`` on an interval, with ``a_s = c + w·f_θ(x̂_s)``.
@@ -309,7 +386,9 @@ def fit_means(theta, x, problem: Problem, targets, config: TRPOConfig):
     target = torch.as_tensor(np.asarray(targets, dtype=float))
     th = theta.detach().clone().requires_grad_(True)
     opt = torch.optim.LBFGS(
-        [th], max_iter=config.init_fit_iterations, line_search_fn="strong_wolfe"
+        [th],
+        max_iter=config.init_fit_iterations if iterations is None else int(iterations),
+        line_search_fn="strong_wolfe",
     )
 
     def closure():
@@ -327,6 +406,65 @@ def fit_means(theta, x, problem: Problem, targets, config: TRPOConfig):
     fitted = th.detach()
     fitted[-1] = theta[-1]
     return fitted if torch.all(torch.isfinite(fitted)) else theta
+
+
+def _improve(theta, x, problem: Problem, targets, config: TRPOConfig):
+    """The policy-improvement step of a warm re-solve (see :func:`trpo_solve`).
+
+    Moves the policy's mean to ``targets`` where they are finite and holds it elsewhere by
+    minimum-norm Gauss–Newton steps on the normalised means: ``Δθ = −Jᵀ (J Jᵀ + λI)⁻¹ e``
+    with ``e = f_θ(x̂) − y`` over all states and ``J`` their Jacobian (:func:`mlp_jacobian`),
+    i.e. the smallest parameter change that meets every target to first order, the system
+    solved by conjugate gradient on products with ``J`` and ``Jᵀ``. A step that does
+    not lower ``‖e‖`` is halved (up to 10 times); ``config.improve_fit_iterations`` steps at
+    most, stopping once ``max |e|`` is below 10% of the policy's std (the TRPO iterations
+    that follow refine the mean anyway). On a circle a target is taken at its image nearest
+    the current mean; ``ℓ`` is unchanged.
+    """
+    S = problem.num_states
+    if targets.shape != (S,):
+        raise ValueError(f"targets must have shape ({S},); got {targets.shape}")
+    move = np.isfinite(targets)
+    if not move.any():
+        return theta
+    space, (c, w) = problem.action_space, tk.action_scale(problem.action_space)
+    hs, name, act = config.hidden_sizes, config.activation, _activation(config)
+    with torch.no_grad():
+        f, jac = mlp_jacobian(theta, x, hs, name)
+        current = c + w * f.numpy()
+        goal = np.where(move, targets, current)
+        if space.circular:
+            half = 0.5 * space.width
+            goal = current + (np.mod(goal - current + half, space.width) - half)
+        y = torch.as_tensor((goal - c) / w)
+        tol = 0.1 * float(torch.exp(theta[-1]))
+        err = f - y
+        for it in range(config.improve_fit_iterations):
+            if float(err.abs().max()) < tol:
+                break
+            if it:
+                jac = mlp_jacobian(theta, x, hs, name)[1]
+            # (J Jᵀ + λI) z = e by conjugate gradient on products with J and Jᵀ (cheaper than
+            # forming the S × S Gram matrix); then Δθ = −Jᵀ z
+            lam = 1e-8 + 1e-6 * float((jac * jac).sum()) / S
+
+            def gram(v, jac=jac, lam=lam):
+                return jac @ (jac.T @ v) + lam * v
+
+            step = -(jac.T @ conjugate_gradient(gram, err, 4 * len(hs) + 20))
+            norm, frac = float(err @ err), 1.0
+            for _ in range(10):
+                cand = theta + frac * step
+                f_new = tk.mlp_forward(cand, x, hs, act)
+                if float((f_new - y) @ (f_new - y)) < norm:
+                    break
+                frac *= 0.5
+            else:
+                break  # no step lowers the error: keep the best parameters so far
+            theta, err = cand, f_new - y
+    if not torch.all(torch.isfinite(theta)):
+        raise _diverged("the improvement step's fit of the mean is not finite", 0)
+    return theta
 
 
 class _Critic:
@@ -366,7 +504,7 @@ def _seeds(config: TRPOConfig, seed: int, stream: int):
 
 
 def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed: int,
-               params=None, iterations=None, record=False) -> TRPOResult:  # fmt: skip
+               params=None, iterations=None, record=False, targets=None) -> TRPOResult:  # fmt: skip
     """Optimise the Gaussian policy for ``reward`` by TRPO on rollouts of ``simulator``.
 
     Parameters
@@ -385,6 +523,11 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
         Default ``config.warm_iterations`` with ``params``, else ``config.cold_iterations``.
     record : bool
         Keep each iteration's parameters and state weights in the history.
+    targets : array (S,), optional
+        With ``params``: a policy-improvement step first — the mean is fitted (warm-started,
+        ``config.improve_fit_iterations`` L-BFGS iterations) to ``targets`` where they are
+        finite and to its own current value elsewhere (NaN entries), then the TRPO
+        iterations run (see :func:`birl.inference.trpo_kernel.improvement_targets`).
 
     References
     ----------
@@ -425,6 +568,8 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
             raise _diverged("the warm-start parameters are not finite", 0)
         theta = torch.as_tensor(p, dtype=torch.float64).clone()
         n_iter = config.warm_iterations if iterations is None else int(iterations)
+        if targets is not None:
+            theta = _improve(theta, x, problem, np.asarray(targets, dtype=float), config)
     act, n_mc = _activation(config), config.policy_samples
     critic = _Critic(x, config, gen) if config.advantage == "critic" else None
     history = []
@@ -507,27 +652,36 @@ class TRPOSolver:
 
     # ------------------------------------------------------------------ host side
     def solve(self, problem: Problem, reward, *, seed: int, params=None, iterations=None,
-              record=False) -> TRPOResult:  # fmt: skip
+              record=False, targets=None) -> TRPOResult:  # fmt: skip
         """:func:`trpo_solve` with this solver's simulator and configuration (eager)."""
         return trpo_solve(problem, self.simulator, reward, config=self.config, seed=seed,
-                          params=params, iterations=iterations, record=record)  # fmt: skip
+                          params=params, iterations=iterations, record=record,
+                          targets=targets)  # fmt: skip
 
     def policy_value(self, problem: Problem, reward, state: TRPOPolicyState) -> np.ndarray:
         """``V`` of the cached Gaussian policy under ``reward`` (its stored ``T_π``)."""
         return trpo_policy_value(problem, reward, state)
 
-    def resolve_on_host(self, problem: Problem, warm: bool, params, reward, seed: int):
+    def resolve_on_host(self, problem: Problem, warm: bool, params, reward, seed: int,
+                        targets=None):  # fmt: skip
         """What the kernel's host callback runs (numpy in, numpy out; deterministic in ``seed``).
 
-        A TRPO solve (warm-started from ``params`` if ``warm``), then the new policy's Monte
-        Carlo ``T_π``, ``(I − γT_π)⁻¹`` and the random-walk candidates' rows, drawn with common
-        random numbers. Returns ``(params, T_π, inverse, walk_start, walk_index, walk_prob,
+        A TRPO solve (warm-started from ``params`` if ``warm``, after the improvement step
+        towards ``targets`` if given), then the new policy's Monte Carlo ``T_π``,
+        ``(I − γT_π)⁻¹`` and the random-walk candidates' rows, drawn with common random
+        numbers. Returns ``(params, T_π, inverse, walk_start, walk_index, walk_prob,
         truncated_mass, num_accepted)`` in the problem's dtype (indices int32).
         """
         cfg, S, sim = self.config, problem.num_states, self.simulator
         dtype = np.dtype(problem.transition.dtype)
         warm_params = np.asarray(params, float) if warm else None
-        result = self.solve(problem, np.asarray(reward, float), seed=int(seed), params=warm_params)
+        if targets is not None and warm:
+            targets = np.asarray(targets, float)
+        else:
+            targets = None
+        result = self.solve(
+            problem, np.asarray(reward, float), seed=int(seed), params=warm_params, targets=targets
+        )
         crn = np.random.SeedSequence([cfg.seed, int(seed) & 0xFFFFFFFF, 1])
         means, std = tk.policy_means(problem, result.params, cfg)
         space, n_mc, r = problem.action_space, cfg.cache_samples, tk.walk_reach(cfg.walk_steps)
@@ -544,7 +698,7 @@ class TRPOSolver:
         kinds = (dtype,) * 4 + (np.int32,) + (dtype,) * 2 + (np.int32,)
         return tuple(np.asarray(a, k) for a, k in zip(arrays, kinds))
 
-    def _resolve(self, problem, params, reward, seed, *, warm: bool):
+    def _resolve(self, problem, params, reward, seed, *, warm: bool, targets=None):
         S, C, B = problem.num_states, self.config.walk_width, tk.walk_width(problem)
         dtype = problem.transition.dtype
         kinds = [
@@ -559,7 +713,12 @@ class TRPOSolver:
         ]
         shapes = tuple(jax.ShapeDtypeStruct(shape, kind) for shape, kind in kinds)  # fmt: skip
         host = functools.partial(self.resolve_on_host, problem, warm)
-        out = jax.pure_callback(host, shapes, params, reward, seed, vmap_method="sequential")
+        if targets is None:
+            out = jax.pure_callback(host, shapes, params, reward, seed, vmap_method="sequential")
+        else:
+            out = jax.pure_callback(
+                host, shapes, params, reward, seed, targets, vmap_method="sequential"
+            )
         state = tk.assemble_state(
             problem, reward, out[:-1], baseline=self.config.staleness_baseline
         )
@@ -602,9 +761,17 @@ class TRPOSolver:
             tk.staleness_gap(problem, st, reward, k_walk, self.config) > self.config.staleness_tol
         )
         seed = jax.random.randint(k_seed, (), 0, np.iinfo(np.int32).max)
+        cfg = self.config
+
+        def resolve(s):
+            targets = None
+            if cfg.warm_improvement:
+                targets = tk.improvement_targets(problem, s, reward, cfg)
+            return self._resolve(problem, s.params, reward, seed, warm=True, targets=targets)
+
         st, n = lax.cond(
             stale,
-            lambda s: self._resolve(problem, s.params, reward, seed, warm=True),
+            resolve,
             lambda s: (s, jnp.zeros((), jnp.int32)),
             st,
         )

@@ -26,8 +26,10 @@ little Monte Carlo noise. A proposal ``R̃ = R + δ e_j`` then costs O(S·(K + C
    ``Q^π(s, π(s); R̃) = R̃(s) + γ T_π[s]·V = V(s)`` (:func:`staleness_gap`). A TRPO policy is
    never exactly optimal, so a candidate's lead is counted from its lead when the policy
    was solved (``staleness_baseline``); a gain beyond ``staleness_tol`` makes it stale;
-3. if stale, a warm TRPO re-solve from ``θ`` on the host (``jax.pure_callback``: all it
-   needs travels in the state), and the state is rebuilt (:func:`assemble_state`).
+3. if stale, a warm re-solve from ``θ`` on the host (``jax.pure_callback``: all it needs
+   travels in the state): the greedy policy-improvement step over the cached candidates
+   (:func:`improvement_targets`, a Gauss–Newton fit on the host), then TRPO
+   iterations; the state is rebuilt (:func:`assemble_state`).
 
 The likelihood gets ``Q(s, k) = R(s) + γ T[s, k]·V^π`` over the lifted MDP's candidates.
 """
@@ -59,6 +61,7 @@ __all__ = [
     "estimate_rows",
     "gae",
     "gaussian_policy_transition",
+    "improvement_targets",
     "mlp_forward",
     "num_parameters",
     "policy_inputs",
@@ -87,7 +90,8 @@ def _is_int(v) -> bool:
 
 _CHOICES = {"activation": ACTIVATIONS, "init_policy": INIT_POLICIES, "advantage": ADVANTAGES}
 _INTEGERS = dict.fromkeys(
-    ("init_fit_iterations", "cg_iters", "max_backtracks", "batch_size", "horizon",
+    ("init_fit_iterations", "improve_fit_iterations", "cg_iters", "max_backtracks",
+     "batch_size", "horizon",
      "critic_iterations", "walk_steps", "policy_samples", "cache_samples", "refresh_every"),
     1,
 ) | {"cold_iterations": 0, "warm_iterations": 0, "seed": 0}  # fmt: skip
@@ -153,6 +157,16 @@ class TRPOConfig:
     """TRPO iterations of a solve from freshly initialised parameters."""
     warm_iterations: int = 10
     """TRPO iterations of a re-solve warm-started from the cached policy."""
+    warm_improvement: bool = True
+    """Begin a warm re-solve with a policy-improvement step: at every state where a
+    candidate (lifted or random-walk) beats the cached policy by more than ``staleness_tol``
+    under the proposed reward — ``Q^π`` from the kernel's cache — the policy's mean is moved
+    to the best candidate's mean by a minimum-norm Gauss–Newton fit from ``θ`` that holds the
+    other states' means; the TRPO iterations then refine it. ``False``: TRPO iterations only
+    (a policy drifts far from optimal when the optimal action of a state jumps, which local
+    trust-region steps are slow to follow)."""
+    improve_fit_iterations: int = 5
+    """Gauss–Newton iterations (at most) of the improvement step's fit of the mean."""
     advantage: str = "model"
     """``"model"``: TD errors of the exact tabular ``V^π`` of the lifted MDP; ``"critic"``: a
     learned value MLP fitted by regression."""
@@ -201,8 +215,9 @@ class TRPOConfig:
                 raise ValueError(
                     f"{name} must be a number in {brackets[0]}{lo}, {hi}{brackets[1]}; got {v!r}"
                 )
-        if not isinstance(self.staleness_baseline, bool):
-            raise ValueError(f"staleness_baseline must be a bool; got {self.staleness_baseline!r}")
+        for name in ("staleness_baseline", "warm_improvement"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be a bool; got {getattr(self, name)!r}")
         if self.batch_size < self.horizon:
             raise ValueError(
                 f"batch_size must be at least one rollout of horizon {self.horizon} steps; "
@@ -595,6 +610,28 @@ def refresh_values(problem: Problem, state: TRPOPolicyState, reward) -> TRPOPoli
     )
     zero = jnp.zeros_like(state.since_refresh)
     return state._replace(value=value, future=future, walk_future=walk_future, since_refresh=zero)
+
+
+def improvement_targets(problem: Problem, state: TRPOPolicyState, reward, config: TRPOConfig):
+    """Greedy policy improvement over the cached candidates: target mean per state (JAX).
+
+    For each state the candidate — lifted (``problem.means``) or random-walk site
+    (``walk_start + h·o``, ``|o| ≤ r``) — of largest ``Q^π(s, Δ; R̃) − V^π(s)`` (the plain
+    advantage, no lead baseline); where it exceeds ``config.staleness_tol`` its mean is the
+    target, elsewhere NaN (keep the policy's mean). Shape (S,), on the action space.
+    """
+    r, h, space = walk_reach(config.walk_steps), config.walk_step_size, problem.action_space
+    base = (reward - state.value)[:, None]
+    adv = jnp.concatenate([state.future + base, state.walk_future + base], axis=1)
+    offsets = h * jnp.arange(-r, r + 1, dtype=state.walk_start.dtype)
+    walk_means = space.wrap(state.walk_start[:, None] + offsets[None, :])
+    lifted = jnp.asarray(problem.means, walk_means.dtype)
+    lifted_means = jnp.broadcast_to(lifted, state.future.shape)
+    means = jnp.concatenate([lifted_means, walk_means], axis=1)
+    best = jnp.argmax(adv, axis=1)[:, None]
+    gain = jnp.take_along_axis(adv, best, axis=1)[:, 0]
+    target = jnp.take_along_axis(means, best, axis=1)[:, 0]
+    return jnp.where(gain > config.staleness_tol, target, jnp.nan)
 
 
 def staleness_gap(problem: Problem, state: TRPOPolicyState, reward, rng_key, config: TRPOConfig):

@@ -105,6 +105,8 @@ def small():
         (dict(gae_lambda=1.5), r"gae_lambda must be a number in \[0.0, 1.0\]"),
         (dict(batch_size=10, horizon=20), "batch_size must be at least one rollout"),
         (dict(init_policy="expert"), "init_policy must be one of"),
+        (dict(warm_improvement=1), "warm_improvement must be a bool; got 1"),
+        (dict(improve_fit_iterations=0), "improve_fit_iterations must be an integer >= 1"),
     ],
 )
 def test_config_rejects_bad_values(kwargs, match):

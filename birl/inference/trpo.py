@@ -23,7 +23,8 @@ taken modulo ``2π`` for an angle, clipped for an acceleration — never a candi
    :func:`mlp_jacobian`), so each product is two matrix–vector products
    (:func:`gaussian_fisher_product`); the P × P Fisher is never formed. The generic double
    backprop ``F v = ∇_θ (∇_θ KL̄ · v)`` (:func:`fisher_vector_product`) gives the same
-   products (tested) at about 5× the cost of a whole solve on the thesis worlds.
+   products (tested); with it a warm re-solve on thesis setting 2 took 0.158 s, against
+   0.041 s.
 4. Full step ``β x`` with ``β = sqrt(2 max_kl / xᵀ(F + λI)x)``; backtracking line search
    ``θ_old + ratio^k β x``, ``k = 0..max_backtracks−1``: the first step with
    ``KL̄ ≤ max_kl`` and ``L > L(θ_old)`` is accepted, else the policy stays.
@@ -374,10 +375,8 @@ def lifted_optimal_means(problem: Problem, reward) -> np.ndarray:
     return np.asarray(problem.means, dtype=float)[policy]
 
 
-def fit_means(theta, x, problem: Problem, targets, config: TRPOConfig, iterations=None):
+def fit_means(theta, x, problem: Problem, targets, config: TRPOConfig):
     """Behaviour cloning of the policy mean onto ``targets`` (S,) by L-BFGS; ``ℓ`` unchanged.
-
-    ``iterations`` L-BFGS iterations (default ``config.init_fit_iterations``).
 
     Loss ``mean_s 1 − cos(a_s − μ*_s)`` on a circle (blind to whole turns), ``mean_s ((a_s −
     μ*_s)/w)²`` on an interval, with ``a_s = c + w·f_θ(x̂_s)``.
@@ -386,9 +385,7 @@ def fit_means(theta, x, problem: Problem, targets, config: TRPOConfig, iteration
     target = torch.as_tensor(np.asarray(targets, dtype=float))
     th = theta.detach().clone().requires_grad_(True)
     opt = torch.optim.LBFGS(
-        [th],
-        max_iter=config.init_fit_iterations if iterations is None else int(iterations),
-        line_search_fn="strong_wolfe",
+        [th], max_iter=config.init_fit_iterations, line_search_fn="strong_wolfe"
     )
 
     def closure():

@@ -259,9 +259,8 @@ def gaussian_fisher_product(jacobian, weights, log_std, damping: float):
     total = float(weights.sum())
 
     def product(v):
-        hv = jacobian.T @ (scale * (jacobian @ v))
-        hv = hv.clone()
-        hv[-1] = hv[-1] + 2.0 * total * v[-1]
+        hv = jacobian.T @ (scale * (jacobian @ v))  # a new tensor: safe to update in place
+        hv[-1] += 2.0 * total * v[-1]
         return hv + damping * v
 
     return product
@@ -672,10 +671,7 @@ class TRPOSolver:
         cfg, S, sim = self.config, problem.num_states, self.simulator
         dtype = np.dtype(problem.transition.dtype)
         warm_params = np.asarray(params, float) if warm else None
-        if targets is not None and warm:
-            targets = np.asarray(targets, float)
-        else:
-            targets = None
+        targets = np.asarray(targets, float) if warm and targets is not None else None
         result = self.solve(
             problem, np.asarray(reward, float), seed=int(seed), params=warm_params, targets=targets
         )

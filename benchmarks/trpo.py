@@ -8,7 +8,8 @@ with K = 16 candidates and the exact lifted tensor):
   then the Monte Carlo ``T_π``, ``(I − γT_π)⁻¹`` and the random-walk candidates' rows;
 * **warm** — the same after a one-step reward change ``R + δ e_j`` (δ = 0.05), warm-started
   from the cold policy as the kernel does it (the improvement step towards the candidates
-  that lead under the new reward, ``warm_iterations`` TRPO iterations, then the same cache).
+  that lead under the new reward, at most ``warm_iterations`` TRPO iterations — fewer once
+  an iteration gains less than ``warm_tol`` — then the same cache).
   The target is warm ≤ 10% of cold. The TRPO part alone is shown too (``trpo``);
 * **PolicyWalk** — a jitted chain (``lax.scan`` over a block of proposals, compile and a first
   block excluded) with δ = 0.05, α = 5, a uniform prior on [−1, 1]: re-solves per 1,000

@@ -107,6 +107,7 @@ def small():
         (dict(init_policy="expert"), "init_policy must be one of"),
         (dict(warm_improvement=1), "warm_improvement must be a bool; got 1"),
         (dict(improve_fit_iterations=0), "improve_fit_iterations must be an integer >= 1"),
+        (dict(warm_tol=-0.1), r"warm_tol must be a number in \[0.0, inf\); got -0.1"),
     ],
 )
 def test_config_rejects_bad_values(kwargs, match):
@@ -450,6 +451,35 @@ def test_improvement_targets_pick_the_best_candidate_where_it_leads(small):
         float(st.walk_start[5]) - cfg.walk_step_size * walk_reach(cfg.walk_steps)
     )
     assert targets[5] == pytest.approx(float(expected), abs=1e-5)
+
+
+def test_warm_resolve_stops_early_and_keeps_the_better_iterate():
+    problem, sim, reward = grid_problem(4)
+    base = dict(hidden_sizes=(16,), batch_size=1000, cold_iterations=40, warm_iterations=6)
+    cold = trpo_solve(problem, sim, reward, config=TRPOConfig(**base), seed=0)
+    # no iteration can gain 10⁶: one TRPO step, then the better of the two iterates under
+    # the re-solve's common random numbers
+    cfg = TRPOConfig(**base, warm_tol=1e6)
+    stop = trpo_solve(problem, sim, reward, config=cfg, seed=1, params=cold.params, record=True)
+    assert len(stop.history) == 1
+    crn = np.random.SeedSequence([cfg.seed, 1, 2])
+    before, after = stop.history[0].params_before, stop.history[0].params_after
+    values = []
+    for p in (before, after):
+        means, std = policy_means(problem, p, cfg)
+        t_pi = estimate_rows(sim, problem.action_space, means, std, cfg.policy_samples,
+                             np.random.default_rng(crn))  # fmt: skip
+        values.append(np.linalg.solve(np.eye(problem.num_states)
+                                      - problem.gamma * t_pi, reward).mean())  # fmt: skip
+    np.testing.assert_array_equal(stop.params, before if values[0] > values[1] else after)
+    assert stop.history[0].mean_value == pytest.approx(values[0], rel=1e-12)
+    # the default tolerance stops on the optimal policy well before warm_iterations ...
+    quick = trpo_solve(problem, sim, reward, config=TRPOConfig(**base), seed=1, params=cold.params)
+    assert len(quick.history) < base["warm_iterations"]
+    # ... and warm_tol=None always runs them all
+    full = trpo_solve(problem, sim, reward, config=TRPOConfig(**base, warm_tol=None), seed=1,
+                      params=cold.params)  # fmt: skip
+    assert len(full.history) == base["warm_iterations"]
 
 
 def test_improvement_step_moves_only_the_targeted_states(small):

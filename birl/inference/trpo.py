@@ -45,10 +45,16 @@ policy is stale: first a policy-improvement step — at every state where a cach
 beats the policy by more than ``staleness_tol`` under the proposed reward, the mean is moved
 to the best candidate's by a minimum-norm Gauss–Newton fit from ``θ``
 (``warm_improvement``, :func:`birl.inference.trpo_kernel.improvement_targets`) — then
-``warm_iterations`` TRPO iterations. (Trust-region steps alone cannot follow an optimal
-action that jumps as the reward moves: in a setting-1 chain the policy's value fell 2–10
-below the lifted optimum in every state; with the step it stays within about 0.3.) Both
-run on the host through ``jax.pure_callback`` with numpy and torch seeds derived from the
+at most ``warm_iterations`` TRPO iterations. (Trust-region steps alone cannot follow an
+optimal action that jumps as the reward moves: in a setting-1 chain the policy's value fell
+2–10 below the lifted optimum in every state; with the step it stays within about 0.3.)
+A warm re-solve stops early (``warm_tol``): each iteration's ``V^π`` replays one random
+stream, and once an iteration raises the mean of ``V^π`` over states by less than
+``warm_tol`` the better of the last two iterates is kept. After the improvement step the
+trust-region iterations mostly gain nothing — on setting-2 chains every iteration's gain
+was within ±0.01, while on setting 5 a sixth of the re-solves gained about 0.13 per
+iteration — so most re-solves take one TRPO step and the ones still improving take them
+all. Both run on the host through ``jax.pure_callback`` with numpy and torch seeds derived from the
 kernel's key; see :mod:`birl.inference.trpo_kernel`.
 ``torch.set_num_threads(1)`` holds during a solve (and torch's LAPACK does its linear solves).
 """
@@ -568,20 +574,34 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
             theta = _improve(theta, x, problem, np.asarray(targets, dtype=float), config)
     act, n_mc = _activation(config), config.policy_samples
     critic = _Critic(x, config, gen) if config.advantage == "critic" else None
-    history = []
+    # a warm re-solve replays one stream for every iteration's T_π (common random numbers)
+    # and stops once an iteration gains less than warm_tol in mean V^π
+    early = params is not None and critic is None and config.warm_tol is not None
+    crn = np.random.SeedSequence([int(config.seed), int(seed) & 0xFFFFFFFF, 2])
+    history, last = [], None
     with _single_thread():
         for it in range(n_iter):
             with torch.no_grad():
                 mean_u = tk.mlp_forward(theta, x, config.hidden_sizes, act).numpy()
             std_u = float(torch.exp(theta[-1]))
-            states, u, nxt = tk.rollouts(problem, simulator, mean_u, std_u, config, rng)
-            if critic is None:
-                t_pi = tk.estimate_rows(simulator, space, c + w * mean_u, w * std_u, n_mc, rng)
+            if early:  # V^π before the rollouts: the stop needs no batch
+                t_pi = tk.estimate_rows(simulator, space, c + w * mean_u, w * std_u, n_mc,
+                                        np.random.default_rng(crn))  # fmt: skip
                 v = _solve(np.eye(S) - gamma * t_pi, r)
-            else:
+                if not np.all(np.isfinite(v)):
+                    raise _diverged("the policy's value V^π is not finite", it)
+                if last is not None and v.mean() - last[1] < config.warm_tol:
+                    theta = theta if v.mean() >= last[1] else last[0]
+                    break
+                last = (theta, float(v.mean()))
+            states, u, nxt = tk.rollouts(problem, simulator, mean_u, std_u, config, rng)
+            if critic is not None:
                 if it == 0:  # pre-fit to the first batch's truncated Monte Carlo returns
                     critic.fit(states, tk.gae(r[states], gamma, 1.0))
                 v = critic.values()
+            elif not early:
+                t_pi = tk.estimate_rows(simulator, space, c + w * mean_u, w * std_u, n_mc, rng)
+                v = _solve(np.eye(S) - gamma * t_pi, r)
             if not np.all(np.isfinite(v)):
                 raise _diverged("the policy's value V^π is not finite", it)
             adv = tk.gae(r[states] + gamma * v[nxt] - v[states], gamma, config.gae_lambda)

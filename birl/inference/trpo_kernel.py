@@ -103,6 +103,7 @@ _NUMBERS = {  # name: (low, high, brackets)
     "gae_lambda": (0.0, 1.0, "[]"),
     "discount": (0.0, 1.0, "[)"),
     "staleness_tol": (0.0, math.inf, "[)"),
+    "warm_tol": (0.0, math.inf, "[)"),
     "walk_step_size": (0.0, math.inf, "()"),
 }
 
@@ -156,7 +157,16 @@ class TRPOConfig:
     cold_iterations: int = 100
     """TRPO iterations of a solve from freshly initialised parameters."""
     warm_iterations: int = 10
-    """TRPO iterations of a re-solve warm-started from the cached policy."""
+    """TRPO iterations (at most, see ``warm_tol``) of a re-solve warm-started from the cached
+    policy."""
+    warm_tol: float | None = 0.01
+    """Early stop of a warm re-solve: once an iteration raises the mean over states of
+    ``V^π`` (the objective from TRPO's uniform start states) by less than ``warm_tol``, the
+    re-solve stops and keeps the better of the last two iterates. In a warm re-solve every
+    iteration's ``T_π`` replays one random stream (common random numbers), so the gain is
+    measured without the independent Monte Carlo noise of two estimates (±0.1 at 400 samples
+    per state on the thesis Object-World, ten times the gains). ``None``: always
+    ``warm_iterations``; only with ``advantage="model"``."""
     warm_improvement: bool = True
     """Begin a warm re-solve with a policy-improvement step: at every state where a
     candidate (lifted or random-walk) beats the cached policy by more than ``staleness_tol``
@@ -207,7 +217,7 @@ class TRPOConfig:
                 raise ValueError(f"{name} must be an integer >= {low}; got {v!r}")
         for name, (lo, hi, brackets) in _NUMBERS.items():
             v = getattr(self, name)
-            if v is None and name in ("init_log_std", "discount"):
+            if v is None and name in ("init_log_std", "discount", "warm_tol"):
                 continue
             ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
             ok = ok and (v >= lo if brackets[0] == "[" else v > lo)

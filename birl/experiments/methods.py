@@ -35,7 +35,8 @@ per-state variance ``ε ≥ δ²``). Its prior's matrices are constants of the c
 every trial compiles its own (~15 s of a loaded core, against ~2–4 s of sampling).
 ``birl-trpo`` runs 2 chains × (500 + 2,000) iterations, every 5th recorded, with cut TRPO
 batches (:func:`_quick_trpo_config`): every stale proposal is a warm TRPO re-solve on the host
-(its improvement step, then TRPO iterations), 6–27% of proposals. At this length the exact
+(its improvement step, then TRPO iterations until one gains less than ``warm_tol``), 8–28%
+of proposals (mean over 10 trials, setting 1 to setting 5). At this length the exact
 chain's mean ILE over 10 trials is already small on settings 1–2 (0.68 on setting 1, 0.39 at
 2 × (3,000 + 12,000); 1.61 on setting 2), so there the TRPO row compares like with like at a
 sixth of the exact row's proposals; on settings 3–5 it is too short for either solver.

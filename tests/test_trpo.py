@@ -506,7 +506,7 @@ def test_improvement_step_moves_only_the_targeted_states(small):
 def test_chain_policy_tracks_the_lifted_optimum():
     # Inside a chain the reward keeps moving; with the improvement step every warm re-solve
     # starts from the greedy policy over the candidates, so the Gaussian policy stays close to
-    # the lifted MDP's optimum for the chain's current reward. Without it, 8 trust-region
+    # the lifted MDP's optimum for the chain's current reward. Without it, ≤ 8 trust-region
     # iterations per re-solve cannot follow an optimal action that jumps: on this instance
     # the policy's V was 2–10 below V* in every state (measured), against ≲ 0.3 with it.
     from birl.domains import objectworld

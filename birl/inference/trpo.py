@@ -54,8 +54,8 @@ stream, and once an iteration raises the mean of ``V^π`` over states by less th
 trust-region iterations mostly gain nothing — on setting-2 chains every iteration's gain
 was within ±0.01, while on setting 5 a sixth of the re-solves gained about 0.13 per
 iteration — so most re-solves take one TRPO step and the ones still improving take them
-all. Both run on the host through ``jax.pure_callback`` with numpy and torch seeds derived from the
-kernel's key; see :mod:`birl.inference.trpo_kernel`.
+all. Both run on the host through ``jax.pure_callback`` with numpy and torch seeds derived
+from the kernel's key; see :mod:`birl.inference.trpo_kernel`.
 ``torch.set_num_threads(1)`` holds during a solve (and torch's LAPACK does its linear solves).
 """
 
@@ -526,10 +526,12 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
     record : bool
         Keep each iteration's parameters and state weights in the history.
     targets : array (S,), optional
-        With ``params``: a policy-improvement step first — the mean is fitted (warm-started,
-        ``config.improve_fit_iterations`` L-BFGS iterations) to ``targets`` where they are
-        finite and to its own current value elsewhere (NaN entries), then the TRPO
-        iterations run (see :func:`birl.inference.trpo_kernel.improvement_targets`).
+        With ``params``: a policy-improvement step first — the mean is moved, by at most
+        ``config.improve_fit_iterations`` minimum-norm Gauss–Newton steps from ``params``, to
+        ``targets`` where they are finite and held at its current value elsewhere (NaN
+        entries), then the TRPO iterations run (see :func:`_improve` and
+        :func:`birl.inference.trpo_kernel.improvement_targets`). A warm solve stops early
+        once an iteration gains less than ``config.warm_tol`` in mean ``V^π``.
 
     References
     ----------
@@ -579,17 +581,21 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
     early = params is not None and critic is None and config.warm_tol is not None
     crn = np.random.SeedSequence([int(config.seed), int(seed) & 0xFFFFFFFF, 2])
     history, last = [], None
+
+    def policy_value(mean_u, std_u, gen, it):  # exact V^π of the Monte Carlo T_π
+        t_pi = tk.estimate_rows(simulator, space, c + w * mean_u, w * std_u, n_mc, gen)
+        v = _solve(np.eye(S) - gamma * t_pi, r)
+        if not np.all(np.isfinite(v)):
+            raise _diverged("the policy's value V^π is not finite", it)
+        return v
+
     with _single_thread():
         for it in range(n_iter):
             with torch.no_grad():
                 mean_u = tk.mlp_forward(theta, x, config.hidden_sizes, act).numpy()
             std_u = float(torch.exp(theta[-1]))
             if early:  # V^π before the rollouts: the stop needs no batch
-                t_pi = tk.estimate_rows(simulator, space, c + w * mean_u, w * std_u, n_mc,
-                                        np.random.default_rng(crn))  # fmt: skip
-                v = _solve(np.eye(S) - gamma * t_pi, r)
-                if not np.all(np.isfinite(v)):
-                    raise _diverged("the policy's value V^π is not finite", it)
+                v = policy_value(mean_u, std_u, np.random.default_rng(crn), it)
                 if last is not None and v.mean() - last[1] < config.warm_tol:
                     theta = theta if v.mean() >= last[1] else last[0]
                     break
@@ -599,11 +605,10 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
                 if it == 0:  # pre-fit to the first batch's truncated Monte Carlo returns
                     critic.fit(states, tk.gae(r[states], gamma, 1.0))
                 v = critic.values()
+                if not np.all(np.isfinite(v)):
+                    raise _diverged("the critic's value is not finite", it)
             elif not early:
-                t_pi = tk.estimate_rows(simulator, space, c + w * mean_u, w * std_u, n_mc, rng)
-                v = _solve(np.eye(S) - gamma * t_pi, r)
-            if not np.all(np.isfinite(v)):
-                raise _diverged("the policy's value V^π is not finite", it)
+                v = policy_value(mean_u, std_u, rng, it)
             adv = tk.gae(r[states] + gamma * v[nxt] - v[states], gamma, config.gae_lambda)
             if critic is not None:
                 critic.fit(states, adv + v[states])

@@ -284,3 +284,21 @@ def test_report_of_a_small_run(tmp_path):
     run_experiment(settings="1", trials=1, methods="prior", out=seeded, root_seed=1, workers=0)
     with pytest.raises(ValueError, match="has root_seed 1 but"):
         build_report(out, tmp_path / "bad", extra_runs=[seeded], figures=False)
+
+
+# --------------------------------------------------------------------------- committed table
+def test_committed_table61_has_every_method_on_every_setting_times_100_trials():
+    """``reports/table61/trials.csv`` (README): 5 settings × 100 trials × every registered
+    method, each trial once, finite metrics, and each world the one its derived seed gives."""
+    trials = pd.read_csv(ROOT / "reports" / "table61" / "trials.csv")
+    assert set(trials["method"]) == set(METHODS)
+    assert not trials.duplicated(["setting", "trial", "method"]).any()
+    for (setting, method), group in trials.groupby(["setting", "method"]):
+        assert sorted(group["trial"]) == list(range(100)), (setting, method)
+    assert sorted(trials["setting"].unique()) == [1, 2, 3, 4, 5]
+    assert np.isfinite(trials[["ile_p1", "ile_p2", "ile_inf", "evd"]].to_numpy()).all()
+    for row in trials.drop_duplicates(["setting", "trial"]).itertuples():
+        seeds = trial_seeds(int(row.root_seed), int(row.setting), int(row.trial), row.method)
+        assert seeds.world_seed == row.world_seed
+    # one world per (setting, trial), whichever run folder the method came from
+    assert (trials.groupby(["setting", "trial"])["world_seed"].nunique() == 1).all()

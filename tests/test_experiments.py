@@ -291,11 +291,9 @@ def test_committed_table61_has_every_method_on_every_setting_times_100_trials():
     """``reports/table61/trials.csv`` (README): 5 settings × 100 trials × every registered
     method, each trial once, finite metrics, and each world the one its derived seed gives."""
     trials = pd.read_csv(ROOT / "reports" / "table61" / "trials.csv")
-    assert set(trials["method"]) == set(METHODS)
-    assert not trials.duplicated(["setting", "trial", "method"]).any()
-    for (setting, method), group in trials.groupby(["setting", "method"]):
-        assert sorted(group["trial"]) == list(range(100)), (setting, method)
-    assert sorted(trials["setting"].unique()) == [1, 2, 3, 4, 5]
+    index = list(zip(trials["setting"], trials["trial"], trials["method"], strict=True))
+    expected = {(s, t, m) for s in range(1, 6) for t in range(100) for m in METHODS}
+    assert len(index) == len(expected) and set(index) == expected
     assert np.isfinite(trials[["ile_p1", "ile_p2", "ile_inf", "evd"]].to_numpy()).all()
     for row in trials.drop_duplicates(["setting", "trial"]).itertuples():
         seeds = trial_seeds(int(row.root_seed), int(row.setting), int(row.trial), row.method)

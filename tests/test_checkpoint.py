@@ -8,6 +8,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from numpyro.infer import MCMC
@@ -88,14 +89,7 @@ def test_npz_round_trip(tmp_path):
 
 
 # --------------------------------------------------------------------------- chains
-@pytest.mark.slow
-def test_run_policywalk_equals_numpyro_mcmc():
-    """The same chain as ``MCMC(PolicyWalk, chain_method="sequential")`` with the same key.
-
-    The log densities agree to float32 rounding only (numpyro compiles the demonstrations as
-    constants, ``run_policywalk`` takes them as arguments); the draws coincide for this key.
-    """
-    problem, demos, args = _world()
+def _mcmc_and_run_policywalk(problem, demos, args):
     run = run_policywalk(birl_model, problem, demos, **args)
     mcmc = MCMC(
         PolicyWalk(birl_model, solver=ExactSolver(), step_size=args["step_size"]),
@@ -107,18 +101,61 @@ def test_run_policywalk_equals_numpyro_mcmc():
         progress_bar=False,
     )
     mcmc.run(args["rng_key"], problem, demos, alpha=args["alpha"])
+    return run, mcmc
+
+
+@pytest.mark.slow
+def test_run_policywalk_equals_numpyro_mcmc_in_float64():
+    """The same chain as ``MCMC(PolicyWalk, chain_method="sequential")`` with the same key.
+
+    The two are *different compiled programs* (numpyro closes over the demonstrations as
+    constants, ``run_policywalk`` takes them as arguments; XLA may fuse and round each its own
+    way), so bit equality is demanded in float64 only: there every decision of the chain (an
+    MH test ``u < exp(Δlp)``, a staleness test ``advantage > 1e-10``) would have to fall
+    within ~1e-15 relative of its threshold to flip, which no draw here comes near. The same
+    holds for one chain run in one block or in blocks of 40 draws (two programs again).
+    """
+    with jax.enable_x64(True):
+        problem, demos, args = _world()
+        assert problem.transition.dtype == np.float64
+        run, mcmc = _mcmc_and_run_policywalk(problem, demos, args)
+        np.testing.assert_array_equal(run.reward, mcmc.get_samples(group_by_chain=True)["reward"])
+        extra = mcmc.get_extra_fields(group_by_chain=True)
+        for name in ("solver_called", "num_solver_calls", "is_accepted"):
+            np.testing.assert_array_equal(run.sample_stats[name], extra[name])
+        for name in ("accept_prob", "lp"):
+            np.testing.assert_allclose(run.sample_stats[name], extra[name], rtol=1e-10, atol=1e-10)
+        assert run.reward.shape == (2, 200, problem.num_states)
+        blocks = run_policywalk(birl_model, problem, demos, checkpoint_every=BLOCK, **args)
+        np.testing.assert_array_equal(run.reward, blocks.reward)
+        for name, value in run.sample_stats.items():
+            np.testing.assert_array_equal(blocks.sample_stats[name], value)
+        np.testing.assert_array_equal(run.num_solver_calls, extra["num_solver_calls"][:, -1])
+        assert np.all((run.acceptance_rate > 0) & (run.acceptance_rate <= 1))
+
+
+@pytest.mark.slow
+def test_run_policywalk_agrees_with_numpyro_mcmc_in_float32():
+    """In float32 the two programs agree on log densities to rounding only (~1e-6 relative).
+
+    What that guarantees: the recorded rewards agree unless an MH decision ``u < exp(Δlp)``
+    falls within rounding of its threshold — probability ~1e-6 per decision, ~1e-3 for these
+    1,320 — so the rewards are compared exactly; ``lp`` and ``accept_prob`` to 1e-4. A
+    staleness decision compares an advantage with ``tol = 1e-5`` and ties between equally good
+    candidates are common in Object-World, so a re-solve flag may flip without changing the
+    reward: at most 1% of the recorded flags may differ.
+    """
+    problem, demos, args = _world()
+    run, mcmc = _mcmc_and_run_policywalk(problem, demos, args)
     np.testing.assert_array_equal(run.reward, mcmc.get_samples(group_by_chain=True)["reward"])
     extra = mcmc.get_extra_fields(group_by_chain=True)
-    for name in ("solver_called", "num_solver_calls", "is_accepted"):
-        np.testing.assert_array_equal(run.sample_stats[name], extra[name])
+    np.testing.assert_array_equal(run.sample_stats["is_accepted"], extra["is_accepted"])
     for name in ("accept_prob", "lp"):
         np.testing.assert_allclose(run.sample_stats[name], extra[name], rtol=1e-4, atol=1e-4)
-    assert run.reward.shape == (2, 200, problem.num_states)
-    # One block per chain or blocks of 40 draws: the same compiled step, the same draws.
-    blocks = run_policywalk(birl_model, problem, demos, checkpoint_every=BLOCK, **args)
-    np.testing.assert_array_equal(run.reward, blocks.reward)
-    np.testing.assert_array_equal(run.num_solver_calls, extra["num_solver_calls"][:, -1])
-    assert np.all((run.acceptance_rate > 0) & (run.acceptance_rate <= 1))
+    flips = np.mean(run.sample_stats["solver_called"] != extra["solver_called"])
+    assert flips <= 0.01, flips
+    calls = np.abs(run.num_solver_calls - extra["num_solver_calls"][:, -1])
+    assert np.all(calls <= 0.01 * run.num_iterations), calls
 
 
 def test_checkpointed_run_equals_plain_run_and_finished_checkpoint_is_reused(tmp_path):

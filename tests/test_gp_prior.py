@@ -254,7 +254,7 @@ def test_chain_matches_enumerated_posterior_with_gp_prior():
     np.testing.assert_allclose(r.mean(0), post.mean(), atol=0.05)
 
 
-def test_same_key_gives_identical_draws_and_vectorized_matches():
+def test_same_key_gives_identical_draws():
     problem, demos = tabular_instance(num_demos=10)
     kw = dict(prior="gp", gp=SMALL_GP, alpha=2.0)
     a = run_chain(problem, demos, key=5, warmup=50, draws=300, chains=2, **kw)
@@ -263,16 +263,26 @@ def test_same_key_gives_identical_draws_and_vectorized_matches():
     np.testing.assert_array_equal(ra, a.get_samples(group_by_chain=True)["reward"])
     a.run(jax.random.key(6), problem, demos, **kw)
     assert not np.array_equal(ra, a.get_samples(group_by_chain=True)["reward"])
-    vec = MCMC(
-        PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5),
-        num_warmup=50,
-        num_samples=300,
-        num_chains=2,
-        chain_method="vectorized",
-        progress_bar=False,
-    )
-    vec.run(jax.random.key(5), problem, demos, **kw)
-    np.testing.assert_array_equal(ra, vec.get_samples(group_by_chain=True)["reward"])
+
+
+def test_vectorized_chains_equal_sequential_chains_in_float64():
+    # Two compiled programs: bit equality is a fair demand in float64 only (test_policywalk).
+    with jax.enable_x64(True):
+        problem, demos = tabular_instance(num_demos=10)
+        assert problem.transition.dtype == np.float64
+        kw = dict(prior="gp", gp=SMALL_GP, alpha=2.0)
+        seq = run_chain(problem, demos, key=5, warmup=50, draws=300, chains=2, **kw)
+        ra = np.asarray(seq.get_samples(group_by_chain=True)["reward"])
+        vec = MCMC(
+            PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5),
+            num_warmup=50,
+            num_samples=300,
+            num_chains=2,
+            chain_method="vectorized",
+            progress_bar=False,
+        )
+        vec.run(jax.random.key(5), problem, demos, **kw)
+        np.testing.assert_array_equal(ra, vec.get_samples(group_by_chain=True)["reward"])
 
 
 def test_mvn_site_is_detected_for_any_multivariate_normal():

@@ -151,7 +151,19 @@ def test_bad_kernel_arguments_are_rejected():
 
 
 def test_vectorized_chains_equal_sequential_chains():
+    """Sequential and vectorized chains are two compiled programs: bit-equal in float64.
+
+    (In float32 their log densities differ by rounding, so a long chain separates once one MH
+    decision falls within ~1e-6 of its threshold; the README says so.)
+    """
+    with jax.enable_x64(True):
+        draws = _sequential_and_vectorized()
+    np.testing.assert_array_equal(draws[0], draws[1])
+
+
+def _sequential_and_vectorized():
     problem, demos = tabular_instance(num_demos=5)
+    assert problem.transition.dtype == np.float64
     draws = []
     for method in ("sequential", "vectorized"):
         mcmc = MCMC(
@@ -164,4 +176,4 @@ def test_vectorized_chains_equal_sequential_chains():
         )
         mcmc.run(jax.random.key(3), problem, demos, alpha=2.0)
         draws.append(np.asarray(mcmc.get_samples(group_by_chain=True)["reward"]))
-    np.testing.assert_array_equal(draws[0], draws[1])
+    return draws

@@ -17,12 +17,20 @@ existing cluster instead, and ``workers=0`` runs them one by one in this process
 
 Only this process writes into the folder, each file atomically
 (:mod:`birl.experiments.storage`), the posterior before the record: a trial is finished
-exactly when its record exists. Killed at any point and started again with the same
-arguments, a sweep skips the finished trials and runs the others, so no trial is lost or
-run twice; a leftover temporary file is removed. A folder made with another configuration is
-refused (``ValueError`` listing the differences). A failed trial is recorded in ``failures/``
-(and retried by the next invocation); :class:`ExperimentResult` lists the failures, and every
-trial of the sweep is accounted for as finished or failed.
+exactly when its record exists. It holds the folder's lock (:meth:`RunFolder.lock`) from
+start to end: a second sweep on the same folder is refused (:class:`RunFolderInUse`, naming
+the holder's pid and start time) instead of recomputing trials and removing the first one's
+temporary files. Killed at any point and started again with the same arguments, a sweep
+skips the finished trials and runs the others, so no trial is lost or run twice; temporary
+files of writers that are gone are removed. On resume every record and posterior is verified
+(:meth:`RunFolder.verify`): a bad one is reported by path (a ``RuntimeWarning``), moved aside
+and its trial run again. A folder made with another configuration is refused
+(:class:`RunFolderError`, a ``ValueError`` listing the differences). A failed trial is
+recorded in ``failures/`` (and retried by the next invocation); :class:`ExperimentResult`
+lists the failures, and every trial of the sweep is accounted for as finished or failed.
+
+``scheduler=ADDRESS`` is tried first, for ``scheduler_timeout`` seconds: an address that does
+not answer ends the call with :class:`SchedulerUnreachable` before the folder is touched.
 """
 
 from __future__ import annotations
@@ -32,9 +40,12 @@ import dataclasses
 import json
 import os
 import platform
+import socket
+import sys
 import time
 import traceback
 import uuid
+import warnings
 from collections.abc import Iterable, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
@@ -43,7 +54,13 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
-from birl.experiments.folder import MANIFEST_FORMAT, RunFolder, TrialFailure
+from birl.experiments.folder import (
+    MANIFEST_FORMAT,
+    RunFolder,
+    RunFolderError,
+    RunFolderInUse,
+    TrialFailure,
+)
 from birl.experiments.methods import METHODS, get_method
 from birl.experiments.storage import atomic_write, atomic_write_json
 from birl.experiments.trials import check_domain, domain_settings, run_trial
@@ -53,6 +70,9 @@ __all__ = [
     "MANIFEST_FORMAT",
     "ExperimentResult",
     "RunFolder",
+    "RunFolderError",
+    "RunFolderInUse",
+    "SchedulerUnreachable",
     "TrialFailure",
     "experiment_command",
     "parse_methods",
@@ -78,6 +98,19 @@ WORKER_ENVIRONMENT = {
     "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
     "MPLBACKEND": "Agg",
 }
+
+
+DEFAULT_SCHEDULER_TIMEOUT = 5.0
+"""Seconds to wait for a Dask scheduler given by address before giving up."""
+
+
+class SchedulerUnreachable(ConnectionError):
+    """The Dask scheduler address cannot be read or does not answer in time.
+
+    The ``birl`` command ends with a one-line error and exit status :attr:`exit_status` on it.
+    """
+
+    exit_status = 2
 
 
 # --------------------------------------------------------------------------- parsing
@@ -174,15 +207,126 @@ def execute_trial(task: TrialTask) -> dict:
     return {"status": "ok", "outcome": outcome, "cpu_time": time.process_time() - start}
 
 
+def check_scheduler(address: str, timeout: float = DEFAULT_SCHEDULER_TIMEOUT) -> None:
+    """Check that a Dask scheduler address can be read and accepts a connection.
+
+    A TCP address is tried with a socket connection, then asked for the server's identity,
+    each within ``timeout`` seconds; other transports (TLS, ``inproc``, ...) are left to
+    :class:`distributed.Client`.
+
+    Raises
+    ------
+    SchedulerUnreachable
+        The address cannot be read, or nothing accepts a connection there in time.
+    """
+    from distributed.comm.addressing import parse_address, parse_host_port
+
+    if not isinstance(address, str) or not address.strip():
+        raise SchedulerUnreachable(
+            f"the scheduler address must be a non-empty string like 'tcp://host:8786'; "
+            f"got {address!r}"
+        )
+    try:
+        scheme, location = parse_address(address)
+        if scheme != "tcp":
+            return
+        host, port = parse_host_port(location)
+    except (ValueError, TypeError) as err:
+        raise SchedulerUnreachable(
+            f"cannot read the scheduler address {address!r} ({err}); expected e.g. "
+            "'tcp://host:8786'"
+        ) from None
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            pass
+    except TimeoutError:
+        raise SchedulerUnreachable(
+            f"no Dask scheduler answered at {address!r} within {timeout:g} s "
+            "(--scheduler-timeout); is it running, and is the address right?"
+        ) from None
+    except OSError as err:
+        reason = err.strerror or type(err).__name__
+        raise SchedulerUnreachable(
+            f"cannot reach a Dask scheduler at {address!r}: {reason}; is it running, and is "
+            "the address right?"
+        ) from None
+    reply = _scheduler_identity(address, timeout)
+    if not isinstance(reply, dict) or reply.get("type") != "Scheduler":
+        raise SchedulerUnreachable(
+            f"{address!r} answers, but not as a Dask scheduler (its identity: {reply!r:.200})"
+        )
+
+
+def _scheduler_identity(address: str, timeout: float):
+    """The ``identity`` reply of the Dask server at ``address``, within ``timeout`` seconds.
+
+    :class:`distributed.Client` can wait forever on a peer that accepts the connection and
+    never answers; this asks in a thread of its own and gives up after ``timeout``.
+    """
+    import asyncio
+    import threading
+
+    from distributed.comm import connect
+
+    outcome: dict = {}
+
+    async def ask():
+        comm = await connect(address, timeout=timeout)
+        try:
+            await comm.write({"op": "identity"})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    def run():
+        try:
+            outcome["reply"] = asyncio.run(asyncio.wait_for(ask(), timeout))
+        except BaseException as err:  # kept for the caller
+            outcome["error"] = err
+
+    thread = threading.Thread(target=run, name="birl-scheduler-probe", daemon=True)
+    thread.start()
+    thread.join(timeout + 2.0)
+    err = outcome.get("error")
+    if thread.is_alive() or isinstance(err, TimeoutError | asyncio.TimeoutError):
+        raise SchedulerUnreachable(
+            f"no Dask scheduler answered at {address!r} within {timeout:g} s "
+            "(--scheduler-timeout); is it running, and is the address right?"
+        )
+    if "reply" not in outcome:
+        raise SchedulerUnreachable(
+            f"the server at {address!r} does not answer as a Dask scheduler "
+            f"({type(err).__name__}: {err}); is the address right?"
+        )
+    return outcome["reply"]
+
+
+def _check_timeout(timeout) -> float:
+    try:
+        value = float(timeout)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if isinstance(timeout, bool) or not (0 < value < float("inf")):
+        raise ValueError(f"scheduler_timeout must be a number of seconds > 0; got {timeout!r}")
+    return value
+
+
 @contextlib.contextmanager
-def _dask_client(scheduler, workers: int):
+def _dask_client(scheduler, workers: int, timeout: float = DEFAULT_SCHEDULER_TIMEOUT):
     import logging
 
     import dask
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
-        with Client(scheduler) as client:
+        try:
+            client = Client(scheduler, timeout=timeout)
+        except Exception as err:  # refused, timed out, or not a scheduler at all
+            raise SchedulerUnreachable(
+                f"cannot connect to the Dask scheduler at {scheduler!r} within {timeout:g} s "
+                f"({type(err).__name__}: {err})"
+            ) from err
+        with client:
             yield client
         return
     env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
@@ -211,7 +355,9 @@ def _dask_client(scheduler, workers: int):
         yield client
 
 
-def _run_tasks(tasks: Sequence[TrialTask], scheduler, workers: int):
+def _run_tasks(
+    tasks: Sequence[TrialTask], scheduler, workers: int, timeout: float = DEFAULT_SCHEDULER_TIMEOUT
+):
     """Yield ``(task, payload)`` as trials finish (in-process when ``workers == 0``)."""
     if not tasks:
         return
@@ -222,7 +368,7 @@ def _run_tasks(tasks: Sequence[TrialTask], scheduler, workers: int):
     from distributed import as_completed
 
     token = uuid.uuid4().hex[:8]
-    with _dask_client(scheduler, workers) as client:
+    with _dask_client(scheduler, workers, timeout) as client:
         futures = {}
         for task in tasks:
             key = f"birl-trial-{task.method}-s{task.setting}-t{task.trial}-{token}"
@@ -261,6 +407,8 @@ class ExperimentResult:
     """Trials found finished in the folder and skipped."""
     wall_time: float
     """Seconds this call took."""
+    recomputed: tuple[str, ...] = ()
+    """Bad files found on resume (:meth:`RunFolder.verify`) whose trials ran again."""
 
     @property
     def ok(self) -> bool:
@@ -292,6 +440,7 @@ def run_experiment(
     workers: int = 2,
     progress: bool = True,
     method_configs: dict | None = None,
+    scheduler_timeout: float = DEFAULT_SCHEDULER_TIMEOUT,
 ) -> ExperimentResult:
     """Run (or resume) a sweep of ``settings × trials × methods``; see the module docstring.
 
@@ -320,10 +469,22 @@ def run_experiment(
     method_configs : dict, optional
         Method name → configuration replacing the registered default (recorded in the
         manifest).
+    scheduler_timeout : float
+        Seconds to wait for ``scheduler`` to answer (:func:`check_scheduler`).
 
     Returns
     -------
     ExperimentResult
+
+    Raises
+    ------
+    RunFolderInUse
+        Another sweep holds the folder's lock.
+    RunFolderError
+        ``out`` is a file, is under a file, is a folder of something else or holds a run of
+        another configuration.
+    SchedulerUnreachable
+        ``scheduler`` cannot be read or does not answer within ``scheduler_timeout``.
     """
     start = time.perf_counter()
     load_start = _load_average()
@@ -337,6 +498,7 @@ def run_experiment(
         raise ValueError(f"workers must be an integer >= 0; got {workers!r}")
     if isinstance(root_seed, bool) or not isinstance(root_seed, int | np.integer) or root_seed < 0:
         raise ValueError(f"root_seed must be an integer >= 0; got {root_seed!r}")
+    scheduler_timeout = _check_timeout(scheduler_timeout)
     overrides = dict(method_configs or {})
     unknown = sorted(set(overrides) - set(methods))
     if unknown:
@@ -351,9 +513,43 @@ def run_experiment(
         "method_configs": {m: _config_dict(c) for m, c in configs.items()},
         "seed_derivation": SEED_DERIVATION,
     }
+    if scheduler is not None:
+        check_scheduler(scheduler, scheduler_timeout)
     folder = RunFolder(out)
+    with folder.lock():
+        return _sweep(
+            folder,
+            config,
+            configs,
+            scheduler=scheduler,
+            workers=int(workers),
+            timeout=scheduler_timeout,
+            progress=progress,
+            clock=(start, started, load_start),
+        )
+
+
+def _sweep(folder: RunFolder, config: dict, configs: dict, *, scheduler, workers: int,
+           timeout: float, progress: bool, clock) -> ExperimentResult:  # fmt: skip
+    """The body of :func:`run_experiment`, run while holding the folder's lock.
+
+    ``clock``: ``(perf_counter at the start, ISO start time, load average at the start)``.
+    """
+    start, started, load_start = clock
+    domain, settings, trials = config["domain"], config["settings"], config["trials"]
+    methods, root_seed = config["methods"], config["root_seed"]
     folder.prepare(config)
-    done = folder.finished()
+    done, bad = folder.verify()
+    recomputed = []
+    for item in bad:
+        moved = folder.set_aside(item)
+        warnings.warn(
+            f"{item.path!r}: {item.reason}; the trial runs again (moved aside: "
+            f"{', '.join(repr(m) for m in moved) or 'nothing'})",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        recomputed.append(item.path)
     wanted = [(s, t, m) for s in settings for t in range(int(trials)) for m in methods]
     todo = [k for k in wanted if k not in done]
     tasks = [TrialTask(domain, s, t, m, int(root_seed), configs[m]) for s, t, m in todo]
@@ -364,7 +560,7 @@ def run_experiment(
     bar = tqdm(total=len(wanted), initial=len(wanted) - len(todo), unit="trial",
                desc="trials", disable=not progress, dynamic_ncols=True)  # fmt: skip
     try:
-        for task, payload in _run_tasks(tasks, scheduler, int(workers)):
+        for task, payload in _run_tasks(tasks, scheduler, workers, timeout):
             key = (task.setting, task.trial, task.method)
             if payload["status"] == "ok":
                 try:
@@ -399,7 +595,8 @@ def run_experiment(
             "trials_run": len(tasks),
             "trials_skipped": len(wanted) - len(todo),
             "failures": len(failures),
-            "workers": int(workers) if scheduler is None else None,
+            "recomputed": recomputed,
+            "workers": workers if scheduler is None else None,
             "scheduler": scheduler,
             "cpu_count": os.cpu_count(),
             "started": started,
@@ -415,6 +612,7 @@ def run_experiment(
         num_run=len(tasks),
         num_skipped=len(wanted) - len(todo),
         wall_time=wall,
+        recomputed=tuple(recomputed),
     )
 
 
@@ -428,12 +626,14 @@ def experiment_command(
     workers: int = 2,
     root_seed: int = 0,
     progress: bool = True,
+    scheduler_timeout: float = DEFAULT_SCHEDULER_TIMEOUT,
 ) -> int:
     """``birl experiment DOMAIN --settings 1-5 --trials 100 --methods a,b --out DIR ...``.
 
     Runs :func:`run_experiment` with the parsed values, prints a summary (trials, failures,
-    the ILE table) and returns the exit status: 0 when every trial finished, 1 otherwise.
-    Bad arguments raise ``ValueError`` naming what is allowed.
+    the ILE table) and returns the exit status: 0 when every trial finished, 1 otherwise
+    (the count of failed trials and the first error are printed to stderr). Bad arguments
+    raise ``ValueError`` naming what is allowed.
     """
     result = run_experiment(
         domain=domain,
@@ -445,18 +645,31 @@ def experiment_command(
         scheduler=scheduler,
         workers=workers,
         progress=progress,
+        scheduler_timeout=scheduler_timeout,
     )
     print(
         f"{len(result.results)} trials finished in {result.run_dir} ({result.num_run} run now, "
         f"{result.num_skipped} found finished) in {result.wall_time:.1f} s"
     )
+    if result.recomputed:
+        print(f"{len(result.recomputed)} bad file(s) found on resume; their trials ran again")
     if not result.results.empty:
         from birl.reports import to_markdown
 
         print(to_markdown(result.table("ile_p1")))
     if result.failures:
+        shown = 20
         print(f"{len(result.failures)} trial(s) failed:")
-        for f in result.failures:
+        for f in result.failures[:shown]:
             print(f"  setting {f.setting} trial {f.trial} {f.method}: {f.error} ({f.path})")
+        if len(result.failures) > shown:
+            print(f"  ... and {len(result.failures) - shown} more (see {result.run_dir}/failures)")
+        first = result.failures[0]
+        total = len(result.results) + len(result.failures)
+        print(
+            f"error: {len(result.failures)} of {total} trials failed; the first: setting "
+            f"{first.setting} trial {first.trial} {first.method}: {first.error} ({first.path})",
+            file=sys.stderr,
+        )
         return 1
     return 0

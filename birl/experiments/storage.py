@@ -1,11 +1,19 @@
 """Atomic files: a reader sees either the previous content or the new one, never a part.
 
 Every file the experiments write goes through :func:`atomic_write`: the bytes are written to a
-temporary file in the *same* folder (``.NAME.tmp-XXXXXXXX``), flushed and ``fsync``-ed, then
-moved over the target with :func:`os.replace` (atomic on POSIX within one file system), and
-the folder itself is ``fsync``-ed so the rename survives a power cut. A process killed at any
-point leaves at worst a stray temporary file, which readers ignore (:func:`is_temporary`) and
-:func:`clean_temporary` removes.
+temporary file in the *same* folder, flushed and ``fsync``-ed, then moved over the target with
+:func:`os.replace` (atomic on POSIX within one file system), and the folder itself is
+``fsync``-ed so the rename survives a power cut. A process killed at any point leaves at worst
+a stray temporary file, which readers ignore (:func:`is_temporary`).
+
+**Temporary files are per writer**: ``.{target name}.tmp-{host}_{pid}_{random}`` names the
+host and process that writes it. Only that writer removes it (when its write fails);
+:func:`clean_temporary` removes only the temporaries of writers that are gone (a process of
+this host that no longer runs, or a name without a writer, from an earlier version), never
+those of a live process or of another host.
+
+Reads name the file they failed on: :func:`read_json` and :func:`read_npz` raise
+:class:`CorruptFileError` (a ``ValueError`` with the path) for content that does not parse.
 """
 
 from __future__ import annotations
@@ -14,7 +22,11 @@ import io
 import json
 import math
 import os
+import re
+import socket
 import tempfile
+import zipfile
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -22,16 +34,43 @@ import numpy as np
 
 __all__ = [
     "TEMP_MARKER",
+    "CorruptFileError",
     "atomic_write",
     "atomic_write_json",
     "atomic_write_npz",
     "clean_temporary",
     "is_temporary",
     "read_json",
+    "read_npz",
+    "temporary_writer",
 ]
 
 TEMP_MARKER = ".tmp-"
-"""Temporary files are named ``.{target name}.tmp-{random}`` beside their target."""
+"""Temporary files are named ``.{target name}.tmp-{host}_{pid}_{random}`` beside their target."""
+
+
+class CorruptFileError(ValueError):
+    """A file that exists but cannot be read as what it should be; the message names it.
+
+    ``path`` is the file and ``reason`` what is wrong with it. The ``birl`` command ends with
+    a one-line error and exit status :attr:`exit_status` on it.
+    """
+
+    exit_status = 1
+
+    def __init__(self, path, message: str):
+        self.path = str(path)
+        self.reason = message
+        super().__init__(f"{self.path!r}: {message}")
+
+
+def _host_tag() -> str:
+    """This host's name as it appears in temporary file names (no ``_``)."""
+    name = re.sub(r"[^A-Za-z0-9.-]", "-", socket.gethostname() or "host")
+    return name[:40] or "host"
+
+
+_HOST = _host_tag()
 
 
 def _file_mode() -> int:
@@ -48,6 +87,43 @@ def is_temporary(path) -> bool:
     """Whether ``path`` names a temporary file of :func:`atomic_write`."""
     name = Path(path).name
     return name.startswith(".") and TEMP_MARKER in name
+
+
+def temporary_writer(path) -> tuple[str, int] | None:
+    """``(host, pid)`` of the process writing the temporary file ``path``.
+
+    ``None`` when the name does not say (a temporary of an earlier version, or not a
+    temporary file at all).
+
+    Examples
+    --------
+    >>> temporary_writer(".t0001.json.tmp-node7_4242_k3j_x9")
+    ('node7', 4242)
+    >>> temporary_writer(".t0001.json.tmp-k3jx9") is None
+    True
+    """
+    name = Path(path).name
+    if not is_temporary(name):
+        return None
+    tail = name.rsplit(TEMP_MARKER, 1)[1]
+    parts = tail.split("_", 2)
+    if len(parts) < 3 or not parts[0] or not parts[1].isdigit():
+        return None
+    return parts[0], int(parts[1])
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    except OSError:
+        return True  # cannot tell: leave its files alone
+    return True
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -81,7 +157,8 @@ def atomic_write(path, write: Callable[[str], None]) -> Path:
     """
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}{TEMP_MARKER}", dir=target.parent)
+    prefix = f".{target.name}{TEMP_MARKER}{_HOST}_{os.getpid()}_"
+    fd, tmp = tempfile.mkstemp(prefix=prefix, dir=target.parent)
     os.close(fd)
     try:
         write(tmp)
@@ -157,15 +234,59 @@ def atomic_write_npz(path, arrays: dict[str, np.ndarray]) -> Path:
 
 
 def read_json(path):
-    """Parse a JSON file written by :func:`atomic_write_json`."""
-    with open(path, encoding="utf-8") as fh:
-        return json.load(fh)
+    """Parse a JSON file written by :func:`atomic_write_json`.
+
+    Raises
+    ------
+    CorruptFileError
+        The file is empty, truncated or not JSON (the message names it).
+    OSError
+        The file cannot be opened (``FileNotFoundError``, ``IsADirectoryError``, ...).
+    """
+    try:
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
+    except UnicodeDecodeError as err:
+        raise CorruptFileError(path, f"not a UTF-8 JSON file ({err})") from err
+    if not text.strip():
+        raise CorruptFileError(path, "the file is empty (a write that did not finish?)")
+    try:
+        return json.loads(text)
+    except ValueError as err:
+        raise CorruptFileError(path, f"not valid JSON ({err}); truncated or damaged") from err
+
+
+def read_npz(path) -> dict[str, np.ndarray]:
+    """All arrays of an ``.npz`` archive (no pickles), read into memory.
+
+    Raises
+    ------
+    CorruptFileError
+        The file is not a readable ``.npz`` archive (empty, truncated, damaged); the message
+        names it and the underlying error (``BadZipFile``, ``EOFError``, ...).
+    OSError
+        The file cannot be opened (``FileNotFoundError``, ``IsADirectoryError``, ...).
+    """
+    with open(path, "rb"):  # OSErrors of the file itself keep their type
+        pass
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            if not hasattr(f, "files"):
+                raise ValueError("a .npy array, not an .npz archive")
+            return {k: f[k] for k in f.files}
+    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as err:
+        raise CorruptFileError(
+            path, f"not a readable .npz archive ({type(err).__name__}: {err})"
+        ) from err
 
 
 def clean_temporary(folder) -> int:
-    """Remove the temporary files left under ``folder`` by killed writers; returns how many.
+    """Remove the temporary files left under ``folder`` by writers that are gone.
 
-    Only call it while no other process writes into ``folder``.
+    A temporary file is removed when its writer (:func:`temporary_writer`) is a process of
+    this host that no longer runs, or when its name does not say (an earlier version's
+    temporaries). Temporaries of a live process, this one included, or of another host are
+    left alone: only their writer removes them. Returns how many files were removed.
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -173,8 +294,12 @@ def clean_temporary(folder) -> int:
     count = 0
     for root, _, files in os.walk(folder):
         for name in files:
-            if is_temporary(name):
-                with _suppress_oserror():
-                    os.unlink(os.path.join(root, name))
-                    count += 1
+            if not is_temporary(name):
+                continue
+            writer = temporary_writer(name)
+            if writer is not None and (writer[0] != _HOST or _pid_alive(writer[1])):
+                continue
+            with _suppress_oserror():
+                os.unlink(os.path.join(root, name))
+                count += 1
     return count

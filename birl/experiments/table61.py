@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from birl.experiments.folder import RunFolder
-from birl.experiments.storage import is_temporary, read_json
+from birl.experiments.folder import RunFolder, load_posterior
+from birl.experiments.storage import CorruptFileError, is_temporary, read_json
 from birl.experiments.trials import build_trial
 
 __all__ = ["build_report", "diagnostics_summary", "runtime_table"]
@@ -100,14 +100,27 @@ def diagnostics_summary(results: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
+def _load_netcdf(path: Path):
+    """A run's posterior file as the installed ArviZ's object; a bad file is named."""
+    from birl.reports import load_netcdf
+
+    load_posterior(path)  # FileNotFoundError or CorruptFileError naming the file
+    try:
+        return load_netcdf(path)
+    except Exception as err:
+        raise CorruptFileError(
+            path, f"cannot read the posterior ({type(err).__name__}: {err})"
+        ) from err
+
+
 def _trial0_diagnostics(folders: list[RunFolder], results: pd.DataFrame) -> pd.DataFrame:
-    from birl.reports import diagnostics_table, load_netcdf
+    from birl.reports import diagnostics_table
 
     runs = {}
     rows = results[(results["trial"] == 0) & results["posterior"].notna()]
     for row in rows.itertuples(index=False):
         path = folders[row.run].root / row.posterior
-        runs[f"{row.method} / setting {row.setting}"] = load_netcdf(path)
+        runs[f"{row.method} / setting {row.setting}"] = _load_netcdf(path)
     if not runs:
         return pd.DataFrame()
     return diagnostics_table(runs)
@@ -123,11 +136,9 @@ def _sessions(folder: RunFolder) -> list[dict]:
 
 def _samples(folders: list[RunFolder], row):
     """Posterior draws of a record (its NetCDF), or its point estimate as one draw."""
-    from birl.reports import load_netcdf
-
     folder = folders[int(row["run"])]
     if isinstance(row.get("posterior"), str):
-        return load_netcdf(folder.root / row["posterior"])
+        return _load_netcdf(folder.root / row["posterior"])
     return folder.learned_reward(int(row["setting"]), 0, row["method"])[None, None, :]
 
 

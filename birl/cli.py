@@ -8,13 +8,34 @@
     birl highway fit ...              BIRL on the 625-state merge problem, per scenario
     birl carfollowing fit ...         BIRL car following on the real I-80 pairs
 
-Bad arguments and bad input end with a one-line ``error: ...`` message and exit code 2; a
-sweep with failed trials exits with code 1.
+**Exit status.**
+
+==  ==========================================================================================
+0   done; for ``birl experiment``: every trial of the sweep finished
+1   the work failed: some trial failed (the count and the first error are printed last), or
+    an input or run file is corrupt or unreadable (a truncated ``.gz`` or ``.nc``, a damaged
+    record or manifest; the message names the file)
+2   usage error: a bad option or argument, a path of the wrong kind (a folder where a file is
+    expected, an output folder under a regular file), a run folder that another sweep holds
+    (the message gives the holder's pid, host and start time) or that holds another
+    configuration, a ``--scheduler`` that does not answer within ``--scheduler-timeout``
+==  ==========================================================================================
+
+These expected errors end with one line ``error: ...`` on stderr that says what was wrong
+(errors of birl's own checks on arguments and inputs, ``ValueError``/``TypeError`` raised by a
+``raise`` in birl, count as expected). Any other exception is a bug and keeps its traceback
+(exit status 1); ``birl --debug COMMAND`` prints the traceback of the expected errors too,
+with the same exit status. Ctrl-C ends with "aborted" and exit status 130. Warnings of birl
+(e.g. a bad file found and recomputed on resume) are one ``warning: ...`` line each.
 """
 
 from __future__ import annotations
 
+import linecache
 import sys
+import traceback
+import warnings
+import zlib
 from pathlib import Path
 
 import typer
@@ -34,7 +55,61 @@ app.add_typer(cf_app, name="carfollowing")
 
 
 class UsageError(Exception):
-    """A user-facing error: printed as one line, exit code 2."""
+    """A user-facing error in the command line: printed as one line, exit code 2."""
+
+
+class InputError(Exception):
+    """An input file that cannot be read: printed as one line, exit code 1."""
+
+
+_STATE = {"debug": False}
+
+
+@app.callback()
+def _root(
+    debug: bool = typer.Option(
+        False, "--debug", help="show the traceback of expected errors too (bad input, ...)"
+    ),
+):
+    """Bayesian inverse reinforcement learning with continuous actions."""
+    _STATE["debug"] = debug
+
+
+def _check_input_file(path: Path, what: str = "file") -> None:
+    """A usage error unless ``path`` is an existing file (not a folder)."""
+    if not path.exists():
+        raise UsageError(f"no such {what}: {path}")
+    if path.is_dir():
+        raise UsageError(f"{path} is a folder; expected a {what}")
+
+
+def _check_output_folder(path: Path, option: str = "--out") -> None:
+    """A usage error when the output folder ``path`` is a file or lies under a file."""
+    for parent in (path, *path.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                where = "is a file" if parent == path else f"is under {parent}, a file"
+                raise UsageError(f"{option} {path} {where}; expected a folder")
+            return
+
+
+def _check_output_file(path: Path, option: str = "--out") -> None:
+    """A usage error when the output file ``path`` is a folder or lies under a file."""
+    if path.is_dir():
+        raise UsageError(f"{option} {path} is a folder; expected a file name")
+    _check_output_folder(path.parent, f"the folder of {option} {path}:")
+
+
+def _read_error(path: Path, err: BaseException) -> InputError:
+    """``InputError`` naming ``path`` for an error raised while reading it."""
+    message = str(err) or type(err).__name__
+    if isinstance(err, EOFError):
+        message = f"the file ends too early, truncated? ({message})"
+    elif isinstance(err, zlib.error | OSError) and "gzip" not in message.lower():
+        message = f"{type(err).__name__}: {message}"
+    if str(path) not in message:
+        message = f"cannot read {path}: {message}"
+    return InputError(message)
 
 
 @app.command()
@@ -50,6 +125,7 @@ def demo(
     """Run BIRL on the embedded default (thesis Object-World setting 2) and write a report."""
     from birl.demo import run_demo
 
+    _check_output_folder(out)
     run_demo(
         out,
         seed=seed,
@@ -71,13 +147,30 @@ def experiment(
     ),
     out: Path = typer.Option(Path("runs/table61"), help="run folder (resumed if it exists)"),
     scheduler: str = typer.Option(None, help="address of an existing Dask scheduler"),
-    workers: int = typer.Option(2, min=1, help="LocalCluster worker processes"),
+    scheduler_timeout: float = typer.Option(
+        5.0, min=0.1, help="seconds to wait for --scheduler to answer before giving up"
+    ),
+    workers: int = typer.Option(
+        2, min=0, help="LocalCluster worker processes (0: run the trials in this process)"
+    ),
     root_seed: int = typer.Option(0, help="root seed every trial's seed derives from"),
     progress: bool = typer.Option(True, help="progress bar over trials"),
 ):
-    """Run a sweep of settings × methods × trials; each trial is saved as it finishes."""
-    from birl.experiments import experiment_command
+    """Run a sweep of settings × methods × trials; each trial is saved as it finishes.
 
+    Exit status 0 when every trial finished, 1 when some failed, 2 for a usage error (a run
+    folder in use by another sweep included).
+    """
+    from birl.experiments import experiment_command, parse_methods, parse_settings
+    from birl.experiments.trials import check_domain
+
+    try:
+        check_domain(domain)
+        parse_settings(settings, domain)
+        parse_methods(methods)
+    except ValueError as err:
+        raise UsageError(str(err)) from err
+    _check_output_folder(out)
     code = experiment_command(
         domain=domain,
         settings=settings,
@@ -88,6 +181,7 @@ def experiment(
         workers=workers,
         root_seed=root_seed,
         progress=progress,
+        scheduler_timeout=scheduler_timeout,
     )
     raise typer.Exit(code=int(code or 0))
 
@@ -108,8 +202,12 @@ def report(
     from birl.experiments import build_report
 
     for folder in (run_dir, *(with_runs or ())):
-        if not folder.is_dir():
+        if not folder.exists():
             raise UsageError(f"run folder {folder} does not exist")
+        if not folder.is_dir():
+            raise UsageError(f"run folder {folder} is a file; expected a folder")
+    if out is not None:
+        _check_output_folder(out)
     index = build_report(run_dir, out, extra_runs=tuple(with_runs or ()), figures=figures)
     print(f"report written to {index}")
 
@@ -125,6 +223,7 @@ def simulate_i80(
     """Simulate the I-80 Powell Street on-ramp with SUMO; write the 18-column NGSIM format."""
     from birl.domains.i80sim import simulate_i80_command
 
+    _check_output_file(out)
     simulate_i80_command(minutes=minutes, seed=seed, out=str(out), lanes=lanes, warmup_s=warmup_s)
 
 
@@ -142,9 +241,12 @@ def ngsim_extract(
 
     if fmt not in ("parquet", "csv"):
         raise UsageError(f"--format must be 'parquet' or 'csv'; got {fmt!r}")
-    if not path.exists():
-        raise UsageError(f"no such file: {path}")
-    frame = read_ngsim(path, strict=strict, location=location)
+    _check_input_file(path)
+    _check_output_folder(out)
+    try:
+        frame = read_ngsim(path, strict=strict, location=location)
+    except (EOFError, OSError, zlib.error, ValueError) as err:  # truncated, damaged, malformed
+        raise _read_error(path, err) from err
     scen = extract_abc(frame)
     paths = scen.to_parquet(out) if fmt == "parquet" else scen.to_csv(out)
     n_all, n_risk = len(scen.scenarios), len(scen.risk_prone.scenarios)
@@ -163,8 +265,9 @@ def highway_fit(
     """Learn A's reward per risk-prone merge scenario; compare with constant speed/IDM/BC."""
     from birl.domains.highway import run_highway_demo
 
-    if path is not None and not path.exists():
-        raise UsageError(f"no such file: {path}")
+    if path is not None:
+        _check_input_file(path)
+    _check_output_folder(out)
     result = run_highway_demo(out, data=path, max_scenarios=max_scenarios, seed=seed)
     print(result["summary"])
     for table in result["tables"][:1]:
@@ -181,33 +284,100 @@ def carfollowing_fit(
     """Learn the follower's reward on real I-80 pairs; RMSE against IDM/constant speed/BC."""
     from birl.domains.carfollowing import run_carfollowing
 
+    _check_output_folder(out)
     result = run_carfollowing(out, seed=seed, train_fraction=train_fraction)
     print(result.summary.to_string())
     print(f"figures and tables written to {out}")
 
 
 def main(argv=None) -> None:
-    """Entry point of the ``birl`` script (``python -m birl``)."""
-    try:
-        app(args=argv, standalone_mode=False)
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except (ValueError, TypeError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except typer.Exit as e:
-        sys.exit(e.exit_code)
-    except typer.Abort:
-        print("aborted", file=sys.stderr)
-        sys.exit(130)
-    except Exception as e:
-        if not _is_click_exception(e):
+    """Entry point of the ``birl`` script (``python -m birl``); see the module docstring for
+    the exit status."""
+    _STATE["debug"] = False
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning(warnings.showwarning)
+        try:
+            code = app(args=argv, standalone_mode=False)
+        except SystemExit:
             raise
-        # A usage error found by the option parser (a bad value, a missing argument): one
-        # line, click's exit code (2).
-        print(f"error: {e.format_message()}", file=sys.stderr)
-        sys.exit(e.exit_code)
+        except BaseException as e:  # sorted by _exit_status; a bug is re-raised as it is
+            status = _exit_status(e)
+            if status is None:
+                raise
+            if _STATE["debug"] and not isinstance(e, typer.Exit):
+                traceback.print_exc()
+            if status == 130:
+                print("aborted", file=sys.stderr)
+            elif not isinstance(e, typer.Exit) and _one_line(e):  # "": the help was shown
+                print(f"error: {_one_line(e)}", file=sys.stderr)
+            sys.exit(status)
+    # click returns the code of ``typer.Exit`` (and a command's return value) instead of
+    # exiting when it is not in standalone mode
+    if isinstance(code, int) and not isinstance(code, bool) and code != 0:
+        sys.exit(code)
+
+
+def _exit_status(e: BaseException) -> int | None:
+    """The exit status of an expected error, ``None`` for a bug (it keeps its traceback)."""
+    if isinstance(e, typer.Exit):
+        return e.exit_code
+    if isinstance(e, KeyboardInterrupt):
+        return 130
+    if isinstance(e, typer.Abort):  # click turns EOFError and KeyboardInterrupt into Abort
+        cause = e.__cause__ or e.__context__
+        return 1 if isinstance(cause, EOFError) else 130
+    if isinstance(e, UsageError):
+        return 2
+    if isinstance(e, InputError):
+        return 1
+    status = getattr(type(e), "exit_status", None)
+    if isinstance(status, int) and isinstance(e, Exception):
+        return status  # birl's own errors: corrupt files, run folders, the scheduler
+    if isinstance(e, Exception) and _is_click_exception(e):
+        return e.exit_code  # the option parser: a bad value, a missing argument (2)
+    if isinstance(e, ValueError | TypeError | FileNotFoundError) and _raised_by_birl(e):
+        return 2  # a check of birl's on an argument or an input, with its message
+    if isinstance(e, OSError) and e.filename is not None:
+        return 1  # the system refused a file (permission, a folder for a file, ...)
+    return None
+
+
+def _one_line(e: BaseException) -> str:
+    if isinstance(e, typer.Abort):
+        cause = e.__cause__ or e.__context__
+        return f"unexpected end of the input ({cause}); is a file truncated?"
+    if isinstance(e, Exception) and _is_click_exception(e):
+        return " ".join(e.format_message().split())
+    text = str(e) or type(e).__name__
+    return " ".join(text.split())
+
+
+def _raised_by_birl(e: BaseException) -> bool:
+    """Whether ``e`` comes from a ``raise`` statement in birl's own code (a deliberate check
+    with a message), not from a library or the interpreter (a bug, keep its traceback)."""
+    tb = e.__traceback__
+    if tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    module = tb.tb_frame.f_globals.get("__name__", "")
+    if module != "birl" and not module.startswith("birl."):
+        return False
+    line = linecache.getline(tb.tb_frame.f_code.co_filename, tb.tb_lineno).strip()
+    return line.startswith("raise ")
+
+
+def _show_warning(default):
+    """``warnings.showwarning`` that prints birl's own warnings as one ``warning:`` line."""
+    root = str(Path(__file__).resolve().parent)
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if str(Path(filename).resolve()).startswith(root):
+            print(f"warning: {message}", file=sys.stderr if file is None else file)
+        else:
+            default(message, category, filename, lineno, file, line)
+
+    return show
 
 
 def _is_click_exception(e: Exception) -> bool:

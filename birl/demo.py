@@ -1,10 +1,13 @@
 """The embedded default run behind ``make demo`` / ``birl demo``.
 
 Thesis Object-World setting 2 (5×5, two blue and one red object, K = 16 angle candidates,
-10 demonstrations of length 4), BIRL with PolicyWalk and the exact solver: 2 chains of
-2,500 warm-up + 50,000 iterations kept every 25th (2,000 draws per chain), uniform prior on
-[−1, 1], lattice step 0.1, α = 5. PolicyWalk moves one of the 25 coordinates per iteration,
-so it needs many cheap iterations per effective draw; thinning keeps the report small.
+10 demonstrations of length 4), BIRL with PolicyWalk and the exact solver, run by
+:func:`birl.experiments.converge.run_until_converged`: 4 chains from over-dispersed starts,
+5,000 warm-up iterations adapting the lattice step (target acceptance 0.3), then rounds of
+20,000 iterations (doubling) until every state's rank-normalised split R-hat ≤ 1.05 and bulk
+ESS ≥ 400, capped at 320,000 per chain; uniform prior on [−1, 1], α = 5. The report's first
+line says whether the chains converged (and, if not, the worst R-hat and ESS; the same
+warning goes to stderr).
 Writes an HTML report with the reward map, the ILE, the diagnostics table and the trace
 plot; when the highway pipeline is available it adds a section on the shipped simulated I-80 file.
 """
@@ -12,6 +15,7 @@ plot; when the highway pipeline is available it adds a section on the shipped si
 from __future__ import annotations
 
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -19,40 +23,63 @@ __all__ = ["run_demo"]
 
 
 def _objectworld_sections(
-    *, seed: int, num_warmup: int, num_samples: int, thinning: int, progress: bool
+    *,
+    seed: int,
+    num_warmup: int,
+    num_samples: int,
+    max_samples: int,
+    thinning: int,
+    progress: bool,
 ):
     import jax
     import numpy as np
     import pandas as pd
-    from numpyro.infer import MCMC
 
     from birl.domains import objectworld
-    from birl.inference import ExactSolver, PolicyWalk
+    from birl.experiments.converge import run_until_converged
     from birl.models import birl_model
     from birl.reports import (
         diagnostics_table,
         learning_metrics,
-        to_inference_data,
         trace_plot,
         world_reward_map_figure,
     )
 
     world = objectworld.thesis(setting=2, seed=seed)
     demos = world.demonstrations(jax.random.key(seed + 1))
-    mcmc = MCMC(
-        PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.1),
+    t0 = time.perf_counter()
+
+    def report(done, summary):
+        if progress:
+            print(f"  {done} iterations per chain: {summary.message()}", file=sys.stderr)
+
+    out = run_until_converged(
+        birl_model,
+        world.problem.replace(features=None, info={}),
+        demos,
+        rng_key=jax.random.key(seed + 2),
         num_warmup=num_warmup,
         num_samples=num_samples,
-        num_chains=2,
+        max_samples=max(max_samples, num_samples),
+        num_chains=4,
         thinning=thinning,
-        chain_method="sequential",
-        progress_bar=progress,
+        step_size=0.1,
+        warn=False,
+        callback=report,
+        prior="uniform",
+        r_max=1.0,
+        alpha=5.0,
     )
-    t0 = time.perf_counter()
-    mcmc.run(jax.random.key(seed + 2), world.problem, demos, prior="uniform", r_max=1.0, alpha=5.0)
     wall = time.perf_counter() - t0
-    reward = np.asarray(mcmc.get_samples()["reward"])
-    idata = to_inference_data(mcmc, demos=demos)
+    reward = np.asarray(out.run.reward).reshape(-1, world.problem.num_states)
+    idata = out.run.to_inference_data()
+    banner = (
+        f"Convergence: {out.summary.message()} — 4 chains × {out.num_samples} iterations "
+        f"after warm-up (adapted step {float(np.mean(out.step_size)):.3f})."
+    )
+    if not out.converged:
+        banner = "WARNING — " + banner + " The figures below are not a converged posterior."
+        print(banner, file=sys.stderr)
     learned = learning_metrics(world.problem, world.true_reward, reward.mean(0))
     zero = learning_metrics(world.problem, world.true_reward, np.zeros_like(reward[0]))
     metrics = pd.DataFrame(
@@ -69,18 +96,25 @@ def _objectworld_sections(
     text = (
         f"Thesis Object-World setting 2 (5×5, {len(world.objects)} objects, K = "
         f"{world.problem.num_actions} angle candidates), {demos.shape[0]} demonstrations of "
-        f"length {demos.shape[1]}. PolicyWalk with the exact solver, 2 chains × "
-        f"({num_warmup} warm-up + {num_samples} iterations, every {thinning}th kept), "
-        f"uniform prior on [−1, 1], step 0.1, α = 5; sampling took {wall:.1f} s. "
-        "ILE is ‖V*_E − V_L‖ under the true reward."
+        f"length {demos.shape[1]}. PolicyWalk with the exact solver, 4 chains × "
+        f"({num_warmup} warm-up iterations adapting the step + {out.num_samples} iterations, "
+        f"every {thinning}th kept), uniform prior on [−1, 1], α = 5; sampling took "
+        f"{wall:.1f} s. ILE is ‖V*_E − V_L‖ under the true reward."
     )
     return (
         [
+            ("Convergence", [banner]),
             ("Object-World: posterior over the reward", [text, fig_map]),
             ("Inverse learning error", [metrics]),
             ("Chain diagnostics", [diag, fig_trace]),
         ],
-        {"ile_p1": learned["ile_p1"], "ile_p2": learned["ile_p2"], "wall_s": wall},
+        {
+            "ile_p1": learned["ile_p1"],
+            "ile_p2": learned["ile_p2"],
+            "wall_s": wall,
+            "converged": out.converged,
+            "banner": banner,
+        },
     )
 
 
@@ -103,9 +137,10 @@ def run_demo(
     out_dir="reports/demo",
     *,
     seed: int = 0,
-    num_warmup: int = 2500,
-    num_samples: int = 50_000,
-    thinning: int = 25,
+    num_warmup: int = 5000,
+    num_samples: int = 20_000,
+    max_samples: int = 320_000,
+    thinning: int = 20,
     progress: bool = True,
     highway: bool = True,
 ) -> Path:
@@ -120,6 +155,7 @@ def run_demo(
         seed=seed,
         num_warmup=num_warmup,
         num_samples=num_samples,
+        max_samples=max_samples,
         thinning=thinning,
         progress=progress,
     )
@@ -133,6 +169,7 @@ def run_demo(
         sections=sections,
         intro=f"Generated by `birl demo` (seed {seed}) in {time.perf_counter() - t0:.0f} s.",
     )
+    print(summary["banner"])
     print(
         f"ILE (p=1) of the posterior-mean reward: {summary['ile_p1']:.3f}; "
         f"report written to {Path(index).resolve()}"

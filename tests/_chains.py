@@ -22,10 +22,12 @@ def tabular_instance(seed=0, num_demos=20, alpha=2.0, features=None):
     return problem, Demonstrations(states, actions)
 
 
-def run_chain(problem, demos, *, key=0, warmup=1000, draws=20000, chains=2, step=0.5, **kw):
+def run_chain(
+    problem, demos, *, key=0, warmup=1000, draws=20000, chains=2, step=0.5, adapt=False, **kw
+):
     """``MCMC(PolicyWalk(birl_model, ExactSolver()))`` run sequentially, no progress bar."""
     mcmc = MCMC(
-        PolicyWalk(birl_model, solver=ExactSolver(), step_size=step),
+        PolicyWalk(birl_model, solver=ExactSolver(), step_size=step, adapt_step_size=adapt),
         num_warmup=warmup,
         num_samples=draws,
         num_chains=chains,

@@ -287,12 +287,18 @@ def test_report_of_a_small_run(tmp_path):
 
 
 # --------------------------------------------------------------------------- committed table
+# The methods the committed table was built with; the methods registered since (the
+# converging PolicyWalk, NUTS) have no committed column yet (README).
+TABLE61_METHODS = ("birl-exact", "birl-gp", "birl-trpo", "gpirl", "maxent", "zero", "prior")
+
+
 def test_committed_table61_has_every_method_on_every_setting_times_100_trials():
-    """``reports/table61/trials.csv`` (README): 5 settings × 100 trials × every registered
-    method, each trial once, finite metrics, and each world the one its derived seed gives."""
+    """``reports/table61/trials.csv`` (README): 5 settings × 100 trials × every method it was
+    built with, each trial once, finite metrics, and each world the one its seed gives."""
     trials = pd.read_csv(ROOT / "reports" / "table61" / "trials.csv")
     index = list(zip(trials["setting"], trials["trial"], trials["method"], strict=True))
-    expected = {(s, t, m) for s in range(1, 6) for t in range(100) for m in METHODS}
+    assert set(TABLE61_METHODS) <= set(METHODS)
+    expected = {(s, t, m) for s in range(1, 6) for t in range(100) for m in TABLE61_METHODS}
     assert len(index) == len(expected) and set(index) == expected
     assert np.isfinite(trials[["ile_p1", "ile_p2", "ile_inf", "evd"]].to_numpy()).all()
     for row in trials.drop_duplicates(["setting", "trial"]).itertuples():

@@ -274,7 +274,7 @@ def test_vectorized_chains_equal_sequential_chains_in_float64():
         seq = run_chain(problem, demos, key=5, warmup=50, draws=300, chains=2, **kw)
         ra = np.asarray(seq.get_samples(group_by_chain=True)["reward"])
         vec = MCMC(
-            PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5),
+            PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5, adapt_step_size=False),
             num_warmup=50,
             num_samples=300,
             num_chains=2,

@@ -101,10 +101,11 @@ def test_chain_records_every_iteration_and_stays_on_lattice():
     extra = mcmc.get_extra_fields(group_by_chain=True)
     for name in ("accept_prob", "is_accepted", "lp", "solver_called", "num_solver_calls"):
         assert extra[name].shape == (2, 500)
-    # Repeated samples appear: moves by exactly one step or none.
-    steps = np.abs(np.diff(r, axis=1)).sum(-1)
-    assert set(np.round(steps / 0.25).astype(int).ravel()) <= {0, 1}
-    assert np.any(steps == 0) and np.any(steps > 0)
+    # Repeated samples appear. An iteration moves one coordinate by one step or none, then
+    # maybe every coordinate by one step together (the shift move): k = a·e_j + b·1.
+    k = np.round(np.diff(r, axis=1) / 0.25).astype(int).reshape(-1, 3)
+    assert all(any(np.sum(np.abs(row - b)) <= 1 for b in (-1, 0, 1)) for row in k)
+    assert np.any(np.all(k == 0, axis=1)) and np.any(k != 0)
     calls = np.asarray(extra["num_solver_calls"])
     assert np.all(np.diff(calls, axis=1) >= 0)
 
@@ -120,7 +121,8 @@ def test_gaussian_prior_and_init_params():
     init = {"reward": jnp.array([0.3, -0.2, 0.0])}
     mcmc.run(jax.random.key(0), problem, demos, prior="gaussian", sigma=0.5, init_params=init)
     r = np.asarray(mcmc.get_samples()["reward"])
-    assert np.abs(r[0] - init["reward"]).sum() <= 0.1 + 1e-6
+    k = np.round((r[0] - np.asarray(init["reward"])) / 0.1).astype(int)  # a·e_j + b·1
+    assert any(np.sum(np.abs(k - b)) <= 1 for b in (-1, 0, 1)), k
 
 
 def test_bad_kernel_arguments_are_rejected():
@@ -130,10 +132,21 @@ def test_bad_kernel_arguments_are_rejected():
             PolicyWalk(birl_model, solver=ExactSolver(), step_size=step)
     with pytest.raises(TypeError, match="solver must implement init/propose/q_values"):
         PolicyWalk(birl_model, solver=object(), step_size=0.1)
-    kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.3)
+    kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.3, adapt_step_size=False)
     mcmc = MCMC(kernel, num_warmup=1, num_samples=1, progress_bar=False)
     with pytest.raises(ValueError, match=r"step_size 0.3 does not divide the prior box \[-1, 1\]"):
         mcmc.run(jax.random.key(0), problem, demos)
+    # Adapted, the initial step need not divide the box.
+    mcmc = MCMC(
+        PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.3),
+        num_warmup=0,
+        num_samples=1,
+        progress_bar=False,
+    )
+    mcmc.run(jax.random.key(0), problem, demos, extra_fields=("step_size",))
+    assert float(mcmc.get_extra_fields()["step_size"][0]) == pytest.approx(0.25)
+    with pytest.raises(ValueError, match="adapt_step_size must be True, False, 'global'"):
+        PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.1, adapt_step_size="yes")
     mcmc = MCMC(
         PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5),
         num_warmup=1,

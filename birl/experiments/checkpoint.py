@@ -38,13 +38,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from birl.experiments.storage import atomic_write_npz
+from birl.experiments.storage import atomic_write_npz, read_npz
 from birl.inference import ExactSolver, PolicyWalk
 from birl.models import Demonstrations, Problem
 
 __all__ = ["CHECKPOINT_FORMAT", "PolicyWalkRun", "clear_compiled_cache", "run_policywalk"]
 
-CHECKPOINT_FORMAT = "birl.policywalk-checkpoint/1"
+CHECKPOINT_FORMAT = "birl.policywalk-checkpoint/2"
 """Format tag stored in every checkpoint file."""
 
 _CACHE: OrderedDict = OrderedDict()
@@ -56,9 +56,12 @@ class PolicyWalkRun(NamedTuple):
 
     reward: np.ndarray
     """(chain, draw, S) — the recorded rewards."""
+    alpha: np.ndarray | None
+    """(chain, draw) — the recorded ``α`` when it has a hyperprior, else ``None``."""
     sample_stats: dict
     """Kernel extra fields (``accept_prob``, ``is_accepted``, ``lp``, ``solver_called``,
-    ``num_switches``, ``num_solver_calls``), each (chain, draw), of the recorded iterations."""
+    ``num_switches``, ``num_solver_calls``, ``step_size``, ``alpha_accept_prob``), each
+    (chain, draw), of the recorded iterations."""
     acceptance_rate: np.ndarray
     """(chain,) — mean MH acceptance probability over *all* iterations (warm-up included)."""
     num_solver_calls: np.ndarray
@@ -74,9 +77,10 @@ class PolicyWalkRun(NamedTuple):
         """ArviZ object of the draws (:func:`birl.reports.to_inference_data`)."""
         from birl.reports import to_inference_data
 
-        return to_inference_data(
-            {"reward": self.reward}, sample_stats=dict(self.sample_stats), **kwargs
-        )
+        draws = {"reward": self.reward}
+        if self.alpha is not None:
+            draws["alpha"] = self.alpha
+        return to_inference_data(draws, sample_stats=dict(self.sample_stats), **kwargs)
 
 
 # --------------------------------------------------------------------------- traced data
@@ -174,7 +178,7 @@ class _Compiled(NamedTuple):
     keep: tuple
 
 
-def _compiled(model, problem, solver, step_size, leaves, model_kwargs, capacity):
+def _compiled(model, problem, solver, kernel_options, leaves, model_kwargs, capacity):
     """The jitted ``init`` and ``collect`` of one chain configuration (cached).
 
     ``collect(state, demos, count, steps)`` runs ``count · steps`` iterations and records the
@@ -185,7 +189,7 @@ def _compiled(model, problem, solver, step_size, leaves, model_kwargs, capacity)
     key = (
         _hashable(model),
         _hashable(solver),
-        float(step_size),
+        _stable_repr(sorted(kernel_options.items())),
         _problem_fingerprint(problem),
         tuple((x.shape, x.dtype.str) for x in leaves),
         _kwargs_fingerprint(model_kwargs),
@@ -195,30 +199,31 @@ def _compiled(model, problem, solver, step_size, leaves, model_kwargs, capacity)
     if hit is not None:
         _CACHE.move_to_end(key)
         return hit
-    kernel = PolicyWalk(model, solver=solver, step_size=step_size)
+    kernel = PolicyWalk(model, solver=solver, **kernel_options)
     fields = tuple(f for f in kernel.default_fields if f != "z")
     kwargs = dict(model_kwargs)
 
     def args(demo_leaves):
         return (problem, _ArrayDemonstrations(*demo_leaves))
 
-    def init_state(rng_key, demo_leaves):
-        return kernel.init(rng_key, 0, None, args(demo_leaves), kwargs)
+    def init_state(rng_key, demo_leaves, num_warmup):
+        return kernel.init(rng_key, num_warmup, None, args(demo_leaves), kwargs)
 
-    def init_constants_eagerly(rng_key, demo_leaves):
+    def init_constants_eagerly(rng_key, demo_leaves, num_warmup):
         # A kernel that reads its prior's constants with numpy (the Gaussian-process prior's
         # precision) needs them concrete while ``init`` is traced.
         with jax.ensure_compile_time_eval():
-            return init_state(rng_key, demo_leaves)
+            return init_state(rng_key, demo_leaves, num_warmup)
 
     jitted = {"plain": jax.jit(init_state), "eager": jax.jit(init_constants_eagerly)}
 
-    def init(rng_key, demo_leaves):
+    def init(rng_key, demo_leaves, num_warmup):
+        num_warmup = jnp.asarray(num_warmup, jnp.int32)
         try:
-            return jitted["plain"](rng_key, demo_leaves)
+            return jitted["plain"](rng_key, demo_leaves, num_warmup)
         except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
             jitted["plain"] = jitted["eager"]
-            return jitted["plain"](rng_key, demo_leaves)
+            return jitted["plain"](rng_key, demo_leaves, num_warmup)
 
     @jax.jit
     def collect(state, demo_leaves, count, steps):
@@ -232,17 +237,15 @@ def _compiled(model, problem, solver, step_size, leaves, model_kwargs, capacity)
         def draw(i, carry):
             st, acc, rew, sts = carry
             st, acc = lax.fori_loop(0, steps, step, (st, acc))
-            rew = rew.at[i].set(st.z["reward"])
+            rew = {k: rew[k].at[i].set(v) for k, v in st.z.items()}
             sts = {f: sts[f].at[i].set(getattr(st, f)) for f in fields}
             return st, acc, rew, sts
 
-        rewards = jnp.zeros((capacity, problem.num_states), state.z["reward"].dtype)
+        rewards = {k: jnp.zeros((capacity, *jnp.shape(v)), v.dtype) for k, v in state.z.items()}
         stats = {f: jnp.zeros((capacity,), jnp.asarray(getattr(state, f)).dtype) for f in fields}
         carry = (state, jnp.zeros((), state.lp.dtype), rewards, stats)
         return lax.fori_loop(0, count, draw, carry)
 
-    # ``kernel.init`` records the prior's lattice box on the kernel when it is traced, and the
-    # step needs it: ``run_policywalk`` calls ``init`` before ``collect``.
     entry = _Compiled(kernel, problem, fields, init, collect, (model, solver))
     _CACHE[key] = entry
     while len(_CACHE) > _CACHE_SIZE:
@@ -299,12 +302,16 @@ def _count(name: str, value, low: int) -> int:
 
 def _load_checkpoint(path: Path, signature: str):
     try:
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}
-    except (OSError, ValueError) as err:
+        data = read_npz(path)
+    except (OSError, ValueError) as err:  # CorruptFileError is a ValueError naming the file
         raise ValueError(
             f"cannot read the checkpoint {str(path)!r} ({err}); delete it to start afresh"
         ) from err
+    if "signature" not in data:
+        raise ValueError(
+            f"the checkpoint {str(path)!r} has no run signature (format "
+            f"{data.get('format')!r}; expected {CHECKPOINT_FORMAT!r}); delete it to start afresh"
+        )
     if str(data.get("format", "")) != CHECKPOINT_FORMAT:
         raise ValueError(
             f"{str(path)!r} is not a PolicyWalk checkpoint (format {data.get('format')!r}; "
@@ -333,6 +340,8 @@ def run_policywalk(
     num_chains: int = 1,
     thinning: int = 1,
     step_size: float = 0.1,
+    adapt_step_size=True,
+    target_accept_prob: float = 0.3,
     solver=None,
     checkpoint=None,
     checkpoint_every: int | None = None,
@@ -359,7 +368,10 @@ def run_policywalk(
     thinning : int
         Every ``thinning``-th iteration is recorded: ``num_samples / thinning`` draws.
     step_size : float
-        Lattice step ``δ`` of the kernel.
+        Lattice step ``δ`` of the kernel (its initial value when adapted).
+    adapt_step_size, target_accept_prob
+        As :class:`birl.inference.PolicyWalk`: ``δ`` adapts during warm-up (default) and is
+        then frozen.
     solver : optional
         The policy solver (default :class:`birl.inference.ExactSolver`).
     checkpoint : str or PathLike, optional
@@ -412,14 +424,19 @@ def run_policywalk(
     block = min(block, num_draws)
     solver = ExactSolver() if solver is None else solver
     leaves = _demo_leaves(problem, demos)
-    comp = _compiled(model, problem, solver, step_size, leaves, model_kwargs, block)
+    options = {
+        "step_size": float(step_size),
+        "adapt_step_size": adapt_step_size,
+        "target_accept_prob": float(target_accept_prob),
+    }
+    comp = _compiled(model, problem, solver, options, leaves, model_kwargs, block)
     leaves = tuple(jnp.asarray(x) for x in leaves)
     keys = [rng_key] if num_chains == 1 else list(jax.random.split(rng_key, num_chains))
     signature = json.dumps(
         {
             "model": f"{getattr(model, '__module__', '')}.{getattr(model, '__qualname__', '')}",
             "solver": _stable_repr(solver),
-            "step_size": float(step_size),
+            "kernel": _stable_repr(sorted(options.items())),
             "problem": _problem_fingerprint(problem),
             "demos": _digest(*leaves),
             "model_kwargs": _kwargs_fingerprint(model_kwargs),
@@ -434,8 +451,11 @@ def run_policywalk(
 
     n_states = problem.num_states
     total = num_chains * (num_warmup + num_samples)
-    template = comp.init(keys[0], leaves)
+    template = comp.init(keys[0], leaves, num_warmup)
     reward = np.zeros((num_chains, num_draws, n_states), np.asarray(template.z["reward"]).dtype)
+    alpha = None
+    if "alpha" in template.z:
+        alpha = np.zeros((num_chains, num_draws), np.asarray(template.z["alpha"]).dtype)
     stats = {
         f: np.zeros((num_chains, num_draws), np.asarray(getattr(template, f)).dtype)
         for f in comp.fields
@@ -449,6 +469,8 @@ def run_policywalk(
         data = _load_checkpoint(path, signature)
         chain, warm_done, draws_done = (int(data[k]) for k in ("chain", "warm_done", "draws_done"))
         reward[...] = data["reward"]
+        if alpha is not None:
+            alpha[...] = data["alpha"]
         for f in comp.fields:
             stats[f][...] = data[f"stat_{f}"]
         accept_sum[...] = data["accept_sum"]
@@ -467,6 +489,7 @@ def run_policywalk(
             "warm_done": np.array(warm_done),
             "draws_done": np.array(draws_done),
             "reward": reward,
+            **({} if alpha is None else {"alpha": alpha}),
             "accept_sum": accept_sum,
             **{f"stat_{f}": v for f, v in stats.items()},
         }
@@ -483,7 +506,7 @@ def run_policywalk(
     while chain < num_chains:
         state = states.get(chain)
         if state is None:
-            state = template if chain == 0 else comp.init(keys[chain], leaves)
+            state = template if chain == 0 else comp.init(keys[chain], leaves, num_warmup)
             states[chain] = state
         while warm_done < num_warmup:
             n = min(warm_block, num_warmup - warm_done)
@@ -496,7 +519,9 @@ def run_policywalk(
         while draws_done < num_draws:
             n = min(block, num_draws - draws_done)
             state, acc, rew, sts = comp.collect(state, leaves, n, thinning)
-            reward[chain, draws_done : draws_done + n] = np.asarray(rew)[:n]
+            reward[chain, draws_done : draws_done + n] = np.asarray(rew["reward"])[:n]
+            if alpha is not None:
+                alpha[chain, draws_done : draws_done + n] = np.asarray(rew["alpha"])[:n]
             for f in comp.fields:
                 stats[f][chain, draws_done : draws_done + n] = np.asarray(sts[f])[:n]
             accept_sum[chain] += float(acc)
@@ -512,6 +537,7 @@ def run_policywalk(
     solver_calls = np.array([int(states[c].num_solver_calls) for c in range(num_chains)])
     return PolicyWalkRun(
         reward=reward,
+        alpha=alpha,
         sample_stats=stats,
         acceptance_rate=accept_sum / iterations,
         num_solver_calls=solver_calls,

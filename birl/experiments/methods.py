@@ -9,6 +9,10 @@ a Bayesian method. :data:`METHODS` registers them by name:
 ================  =========================================================================
 ``birl-exact``    PolicyWalk + :class:`~birl.inference.ExactSolver`, uniform prior on
                   ``[-1, 1]^S``, lattice step 0.1 (the thesis worlds' rewards are ±1 and 0)
+``birl-converged`` the same kernel with the step adapted during warm-up (target acceptance
+                  0.3) and 4 over-dispersed chains extended until every state's R-hat ≤ 1.05
+                  and bulk ESS ≥ 400 (:mod:`birl.experiments.converge`); its diagnostics
+                  record ``converged``, ``rhat_max``, ``ess_bulk_min``
 ``birl-gp``       the same with ``prior="gp"`` — registered only if
                   :func:`birl.models.birl_model` accepts it (``"gp" in birl.models.PRIORS``)
 ``birl-trpo``     PolicyWalk + ``TRPOSolver`` — registered only if ``birl.inference.trpo``
@@ -153,6 +157,18 @@ class BIRLConfig:
     """``"exact"`` (:class:`~birl.inference.ExactSolver`) or ``"trpo"``."""
     trpo: Any = None
     """A ``TRPOConfig`` for ``solver="trpo"`` (``None``: the solver's defaults)."""
+    adapt_step_size: Any = False
+    """Adapt the lattice step during warm-up (:class:`birl.inference.PolicyWalk`). ``False``
+    for the methods of the committed Table 6.1, which used the fixed step."""
+    converge: bool = False
+    """Run :func:`birl.experiments.converge.run_until_converged` (``num_chains`` chains,
+    first round ``num_samples``, doubling to ``max_samples``) instead of fixed lengths."""
+    max_samples: int = 320_000
+    """Cap on the iterations per chain of a converging run."""
+    rhat_max: float = 1.05
+    """R-hat threshold of a converging run."""
+    ess_min: float = 400.0
+    """Bulk-ESS threshold of a converging run."""
 
     def __post_init__(self):
         if self.solver not in ("exact", "trpo"):
@@ -228,22 +244,43 @@ def _birl(world, demos: Demonstrations, rng_key, config: BIRLConfig) -> TrialRes
         # same for every trial of a setting, and so is the compiled chain.
         problem = problem.replace(features=None, info={})
     solver = None if config.solver == "exact" else _trpo_solver(world, config.trpo)
-    run = run_policywalk(
-        birl_model,
-        problem,
-        demos,
+    common = dict(
         rng_key=rng_key,
         num_warmup=config.num_warmup,
         num_samples=config.num_samples,
         num_chains=config.num_chains,
         thinning=config.thinning,
         step_size=config.step_size,
+        adapt_step_size=config.adapt_step_size,
         solver=solver,
         prior=config.prior,
         r_max=config.r_max,
         alpha=config.alpha,
         **prior_kwargs,
     )
+    extra = {}
+    if config.converge:
+        from birl.experiments.converge import run_until_converged
+
+        out = run_until_converged(
+            birl_model,
+            problem,
+            demos,
+            max_samples=config.max_samples,
+            rhat_max=config.rhat_max,
+            ess_min=config.ess_min,
+            **common,
+        )
+        run = out.run
+        extra = {
+            "converged": bool(out.converged),
+            "rhat_max": float(out.summary.rhat_max),
+            "ess_bulk_min": float(out.summary.ess_bulk_min),
+            "iterations_per_chain": int(out.num_samples),
+            "step_size": float(np.mean(out.step_size)),
+        }
+    else:
+        run = run_policywalk(birl_model, problem, demos, **common)
     draws = np.asarray(run.reward, dtype=np.float64)
     return TrialResult(
         method="birl",
@@ -258,6 +295,7 @@ def _birl(world, demos: Demonstrations, rng_key, config: BIRLConfig) -> TrialRes
             "solver_calls_per_1000": 1000.0
             * float(np.sum(run.num_solver_calls))
             / float(np.sum(run.num_iterations)),
+            **extra,
         },
     )
 
@@ -393,6 +431,21 @@ def _registry():
             BIRLConfig(),
             "birl",
             "PolicyWalk, exact solver, uniform prior on [-1, 1], step 0.1",
+        ),
+        "birl-converged": Method(
+            "birl-converged",
+            _birl,
+            BIRLConfig(
+                adapt_step_size=True,
+                converge=True,
+                num_chains=4,
+                num_warmup=5000,
+                num_samples=20000,
+                thinning=20,
+            ),
+            "birl",
+            "PolicyWalk, exact solver, uniform prior, adapted step, 4 chains run until "
+            "R-hat <= 1.05 and bulk ESS >= 400 (cap 320,000 per chain)",
         ),
     }
     unavailable = {}

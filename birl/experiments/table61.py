@@ -24,6 +24,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -95,9 +96,100 @@ def diagnostics_summary(results: pd.DataFrame) -> pd.DataFrame:
             "ess_tail_min (median)": grouped["mcmc_ess_tail_min"].median(),
             "acceptance_rate": grouped["diag_acceptance_rate"].mean(),
             "solver_calls_per_1000": grouped["diag_solver_calls_per_1000"].mean(),
+            "converged share": converged_shares(birl).reindex(grouped.size().index),
         }
     )
     return out
+
+
+def paired_comparison(
+    results: pd.DataFrame, reference: str = "gpirl", metric: str = "ile_p1"
+) -> pd.DataFrame:
+    """Each method against ``reference`` on the same (setting, trial) worlds.
+
+    Per (method, setting): the number of paired trials, the mean and median of the method's
+    ``metric``, the mean and median paired difference (method − reference; negative: the
+    method is better), the share of trials the method wins, and the two-sided Wilcoxon
+    signed-rank p-value of the differences (``nan`` when fewer than 5 pairs or all zero).
+    """
+    from scipy.stats import wilcoxon
+
+    if results.empty or reference not in set(results["method"]):
+        return pd.DataFrame()
+    ref = results[results["method"] == reference].set_index(["setting", "trial"])[metric]
+    rows = []
+    for (method, setting), group in results.groupby(["method", "setting"], sort=False):
+        if method == reference:
+            continue
+        g = group.set_index(["setting", "trial"])[metric]
+        both = pd.concat([g, ref], axis=1, keys=["m", "r"], join="inner").dropna()
+        d = (both["m"] - both["r"]).to_numpy(dtype=float)
+        p = float("nan")
+        if d.size >= 5 and np.any(d != 0):
+            p = float(wilcoxon(d).pvalue)
+        rows.append(
+            {
+                "method": method,
+                "setting": setting,
+                "pairs": int(d.size),
+                f"{metric} mean": float(both["m"].mean()) if d.size else float("nan"),
+                f"{metric} median": float(both["m"].median()) if d.size else float("nan"),
+                f"{reference} median": float(both["r"].median()) if d.size else float("nan"),
+                "mean difference": float(d.mean()) if d.size else float("nan"),
+                "median difference": float(np.median(d)) if d.size else float("nan"),
+                "wins": float(np.mean(d < 0)) if d.size else float("nan"),
+                "wilcoxon p": p,
+            }
+        )
+    if not rows:
+        return pd.DataFrame()
+    return pd.DataFrame(rows).set_index(["method", "setting"])
+
+
+#: R-hat thresholds of the convergence protocol (DESIGN §3a); bulk ESS ≥ :data:`ESS_MIN`.
+RHAT_MAX = {"nuts": 1.01, "policywalk": 1.05}
+ESS_MIN = 400.0
+
+
+def rhat_threshold(method: str) -> float:
+    """The R-hat a trial of ``method`` must reach: 1.01 for NUTS, 1.05 for PolicyWalk."""
+    return RHAT_MAX["nuts"] if "nuts" in str(method) else RHAT_MAX["policywalk"]
+
+
+def converged_shares(results: pd.DataFrame) -> pd.Series:
+    """Share of each (method, setting)'s BIRL trials whose worst R-hat and least bulk ESS met
+    the thresholds (:func:`rhat_threshold`, :data:`ESS_MIN`)."""
+    birl = results[results["mcmc_rhat_max"].notna()]
+    if birl.empty:
+        return pd.Series(dtype=float)
+    limit = birl["method"].map(rhat_threshold)
+    ok = (birl["mcmc_rhat_max"] <= limit) & (birl["mcmc_ess_bulk_min"] >= ESS_MIN)
+    return ok.groupby([birl["method"], birl["setting"]], sort=False).mean()
+
+
+def convergence_warning(results: pd.DataFrame, minimum: float = 0.95) -> str | None:
+    """A warning naming every (method, setting) cell below ``minimum`` converged trials."""
+    if "mcmc_rhat_max" not in results.columns:
+        return None
+    shares = converged_shares(results)
+    bad = shares[shares < minimum]
+    if bad.empty:
+        return None
+    birl = results[results["mcmc_rhat_max"].notna()]
+    parts = []
+    for (method, setting), share in bad.items():
+        cell = birl[(birl["method"] == method) & (birl["setting"] == setting)]
+        parts.append(
+            f"{method} setting {setting}: {100 * share:.0f}% converged, worst R-hat "
+            f"{cell['mcmc_rhat_max'].max():.3g} (threshold {rhat_threshold(method):g}), "
+            f"median minimum bulk ESS {cell['mcmc_ess_bulk_min'].median():.0f} (threshold "
+            f"{ESS_MIN:g})"
+        )
+    return (
+        "WARNING — posteriors that did not converge (cells marked † in the ILE tables): "
+        + "; ".join(parts)
+        + "."
+    )
 
 
 def _load_netcdf(path: Path):
@@ -316,6 +408,7 @@ def build_report(
         Paragraph,
         TableBlock,
         ile_table,
+        mark_unconverged,
         to_latex,
         to_markdown,
         write_html_report,
@@ -334,6 +427,14 @@ def build_report(
         )
         for metric in METRICS
     }
+    shares = {}
+    if "mcmc_rhat_max" in results.columns:
+        shares = {(s, m): v for (m, s), v in converged_shares(results).items()}
+    for table in tables.values():
+        mark_unconverged(table, shares)
+    warning = convergence_warning(results)
+    if warning:
+        print(warning, file=sys.stderr)
     md_parts, tex_parts = [], []
     for metric, table in tables.items():
         stem = _STEMS[metric]
@@ -368,10 +469,22 @@ def build_report(
         "ile_p2": "ILE, p = 2",
         "evd": "EVD (mean over states of the value lost; Levine's valuescore)",
     }
-    ile_blocks = [Paragraph(summary)]
+    ile_blocks = ([Paragraph(warning)] if warning else []) + [Paragraph(summary)]
     for metric, table in tables.items():
         ile_blocks.append(TableBlock(table, caption=None, name=_STEMS[metric]))
         ile_blocks.append(Paragraph(captions[metric] + "; cells mean ± 95% interval half-width."))
+    paired = paired_comparison(results)
+    if not paired.empty:
+        paired.to_csv(out / "paired-vs-gpirl.csv")
+        ile_blocks += [
+            TableBlock(paired, name="paired-vs-gpirl"),
+            Paragraph(
+                "Each method against GPIRL on the same worlds and demonstrations (ILE, p = 1): "
+                "medians, the paired difference (method − GPIRL; negative favours the "
+                "method), the share of trials the method wins, and the two-sided Wilcoxon "
+                "signed-rank p-value of the differences."
+            ),
+        ]
     sections = [("Inverse learning error", ile_blocks)]
     if not runtime.empty:
         sections.append(
@@ -394,7 +507,9 @@ def build_report(
             "Over all trials of each BIRL method and setting: split R-hat and ESS of the reward "
             "per state, summarised per trial by the median and the worst state, then by the "
             "median over trials; the mean MH acceptance probability over all iterations and "
-            "the re-solves per 1,000 proposals."
+            "the re-solves per 1,000 proposals; the share of trials whose worst R-hat and least "
+            "bulk ESS met the protocol's thresholds (R-hat ≤ 1.05 for PolicyWalk, ≤ 1.01 for "
+            "NUTS; ESS ≥ 400)."
         )]  # fmt: skip
     if not diag_0.empty:
         diag_blocks += [TableBlock(diag_0, name="mcmc-diagnostics-trial-0"), Paragraph(

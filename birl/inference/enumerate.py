@@ -50,12 +50,10 @@ def enumerate_posterior(
     """Score every lattice point of ``[-r_max, r_max]^S`` with ``model``'s log density.
 
     ``kwargs`` are the model's keyword arguments (``prior``, ``alpha``, …); ``Q*`` of every
-    point comes from policy iteration from scratch.
+    point comes from policy iteration from scratch. A ``step_size`` that does not divide
+    ``r_max`` (an adapted PolicyWalk step) gives the lattice ``δ·{−m..m}``, ``m = ⌊r_max/δ⌋``.
     """
-    m = r_max / step_size
-    if abs(m - round(m)) > 1e-9:
-        raise ValueError(f"step_size {step_size} does not divide r_max {r_max}")
-    m = int(round(m))
+    m = int(np.floor(r_max / step_size + 1e-6))
     values = step_size * np.arange(-m, m + 1)
     n_points = len(values) ** problem.num_states
     if n_points > max_points:

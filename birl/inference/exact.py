@@ -183,6 +183,15 @@ class ExactSolver:
         )
         return st
 
+    def shift(self, problem: Problem, state: ExactPolicyState, c):
+        """The state for the reward ``R + c·1`` (every state's reward moved by ``c``).
+
+        Rows of ``T_π`` sum to 1, so ``(I − γT_π)⁻¹ 1 = 1/(1 − γ)``: ``V`` moves by
+        ``c/(1 − γ)``, every ``Q`` by the same, and the policy stays optimal. O(S·K).
+        """
+        dv = c / (1.0 - problem.gamma)
+        return state._replace(value=state.value + dv, future=state.future + problem.gamma * dv)
+
     # ------------------------------------------------------------------ internals
     def _tol(self, reward):
         return improvement_tolerance(reward.dtype) if self.tol is None else self.tol

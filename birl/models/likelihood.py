@@ -18,6 +18,7 @@ import numpy as np
 import numpyro
 import numpyro.distributions as dist
 from jax.scipy.special import logsumexp
+from numpyro.distributions import constraints
 
 from birl.models.demonstrations import Demonstrations
 from birl.models.gp_prior import GPPrior
@@ -98,7 +99,8 @@ def log_likelihood(problem: Problem, demos: Demonstrations, q_values, alpha: flo
     logp = jax.nn.log_softmax(logits, axis=-1)
     if problem.is_continuous:
         return jnp.sum(logsumexp(logp + demos.log_emission(problem), axis=-1))
-    a = jnp.asarray(np.asarray(actions, dtype=np.int32))
+    # jnp, not np: inside a compiled chain (``run_policywalk``) the actions are traced
+    a = jnp.asarray(actions).astype(jnp.int32)
     return jnp.sum(jnp.take_along_axis(logp, a[:, None], axis=-1))
 
 
@@ -109,13 +111,15 @@ def birl_model(
     prior: str = "uniform",
     r_max: float = 1.0,
     sigma: float = 1.0,
-    alpha: float = 1.0,
+    alpha=1.0,
     q_values=None,
     gp: GPPrior | None = None,
+    q_fn=None,
 ):
     """NumPyro model of BIRL: ``R ~ prior``, demonstrations scored by the Boltzmann likelihood.
 
-    Sample site ``"reward"`` (shape ``(S,)``) and factor ``"demonstrations"``.
+    Sample site ``"reward"`` (shape ``(S,)``), sample site ``"alpha"`` when ``alpha`` is a
+    distribution, and factor ``"demonstrations"``.
 
     Parameters
     ----------
@@ -125,20 +129,41 @@ def birl_model(
         Uniform on the box ``[-r_max, r_max]^S``, ``N(0, sigma² I)``, or the Gaussian-process
         prior ``N(0, K)`` over the problem's features (``Problem(features=...)``), ``K`` the ARD
         RBF kernel of ``gp`` (:mod:`birl.models.gp_prior`).
-    alpha : float
-        The expert's rationality (inverse temperature), positive.
+    alpha : float or numpyro.distributions.Distribution
+        The expert's rationality (inverse temperature), positive. A float fixes it; a
+        distribution with positive support (e.g. ``dist.LogNormal(jnp.log(5.0), 1.0)``) is a
+        hyperprior, and ``alpha`` becomes a sample site of the model. ``α`` and the reward's
+        scale trade off (``α·Q*(R) = Q*(α·R)``): only the reward prior (its box ``r_max`` or
+        its scale ``sigma``) and the hyperprior pin the product, so a vague hyperprior with a
+        Gaussian reward prior leaves a ridge the chains can drift along.
     q_values : array (S, K), optional
         ``Q*`` for the sampled reward. PolicyWalk passes its cached optimal policy's values;
-        when omitted the model solves the MDP itself (policy iteration), so it can be used on
-        its own with ``numpyro.infer.util.log_density`` or ``Predictive``.
+        when omitted the model solves the MDP itself (``q_fn``), so it can be used on its own
+        with ``numpyro.infer.util.log_density``, ``Predictive`` or NUTS.
     gp : GPPrior, optional
         The GP prior's hyperparameters (``prior="gp"`` only; default ``GPPrior()``).
+    q_fn : callable, optional
+        ``q_fn(problem, reward) -> Q*`` used when ``q_values`` is omitted (default
+        :func:`birl.models.optimal_q`, policy iteration; NUTS uses a solver with a cheap
+        custom derivative).
     """
     if not isinstance(problem, Problem):
         raise TypeError(f"birl_model's first argument must be a birl Problem; got {type(problem)}")
     if not isinstance(demos, Demonstrations):
         raise TypeError(f"birl_model's second argument must be Demonstrations; got {type(demos)}")
-    alpha = _positive("alpha", alpha)
+    alpha_prior = alpha if isinstance(alpha, dist.Distribution) else None
+    if alpha_prior is None:
+        alpha = _positive("alpha", alpha)
+    elif alpha_prior.batch_shape != () or alpha_prior.event_shape != ():
+        raise ValueError(
+            f"an alpha hyperprior must be a scalar distribution; got batch shape "
+            f"{alpha_prior.batch_shape} and event shape {alpha_prior.event_shape}"
+        )
+    elif alpha_prior.support is not constraints.positive:
+        raise ValueError(
+            f"an alpha hyperprior needs positive support (e.g. dist.LogNormal, dist.Gamma); "
+            f"got {type(alpha_prior).__name__} with support {alpha_prior.support}"
+        )
     if not isinstance(demos.states, jax.core.Tracer):
         demos.validate(problem)
     if gp is not None and not isinstance(gp, GPPrior):
@@ -159,6 +184,8 @@ def birl_model(
         dtype=problem.transition.dtype,
     )
     reward = numpyro.sample("reward", fn)
+    if alpha_prior is not None:
+        alpha = numpyro.sample("alpha", alpha_prior)
     if q_values is None:
-        q_values = optimal_q(problem, reward)
+        q_values = (optimal_q if q_fn is None else q_fn)(problem, reward)
     numpyro.factor("demonstrations", log_likelihood(problem, demos, q_values, alpha))

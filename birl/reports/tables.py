@@ -22,7 +22,15 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-__all__ = ["format_ile_table", "ile_summary", "ile_table", "to_csv", "to_latex", "to_markdown"]
+__all__ = [
+    "format_ile_table",
+    "ile_summary",
+    "ile_table",
+    "mark_unconverged",
+    "to_csv",
+    "to_latex",
+    "to_markdown",
+]
 
 _METRIC_LABELS = {
     "ile_p1": "ILE, p = 1",
@@ -175,8 +183,25 @@ def format_ile_table(table: pd.DataFrame, *, digits: int = 3) -> pd.DataFrame:
                 out.loc[s, m] = _fmt(float(mean), digits)
             else:
                 out.loc[s, m] = f"{float(mean):.{digits}f} ± {float(half):.{digits}f}"
+            if (s, m) in table.attrs.get("unconverged", {}) and out.loc[s, m] != "–":
+                out.loc[s, m] += " †"
     out.columns.name = "method"
     return out
+
+
+def mark_unconverged(table: pd.DataFrame, shares: dict, *, minimum: float = 0.95):
+    """Mark the cells of an :func:`ile_table` built from trials that did not all converge.
+
+    ``shares`` maps ``(setting, method)`` to the share of that cell's trials whose chains met
+    the R-hat/ESS thresholds; every cell below ``minimum`` gets a ``†`` in Markdown/LaTeX
+    and the caption says what it means. Returns the table (its ``attrs`` updated).
+    """
+    if not _is_ile_table(table):
+        raise TypeError("mark_unconverged expects the result of ile_table()")
+    bad = {k: float(v) for k, v in shares.items() if np.isfinite(v) and v < minimum}
+    table.attrs["unconverged"] = bad
+    table.attrs["converged_minimum"] = float(minimum)
+    return table
 
 
 def _ile_caption(table: pd.DataFrame) -> str:
@@ -190,7 +215,15 @@ def _ile_caption(table: pd.DataFrame) -> str:
         else "0"
     )
     label = _METRIC_LABELS.get(metric, metric)
-    return f"{label}: mean ± {100 * conf:g}% Student-t interval half-width over {trials} trials"
+    text = f"{label}: mean ± {100 * conf:g}% Student-t interval half-width over {trials} trials"
+    if table.attrs.get("unconverged"):
+        share = 100 * table.attrs.get("converged_minimum", 0.95)
+        text += (
+            f"; † marks a cell where fewer than {share:g}% of the trials' chains converged "
+            "(worst R-hat and minimum bulk ESS against the method's thresholds): not a "
+            "converged posterior"
+        )
+    return text
 
 
 def _cells(frame: pd.DataFrame, digits: int, index: bool):

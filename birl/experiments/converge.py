@@ -1,0 +1,238 @@
+"""PolicyWalk runs that stop when their chains have mixed (DESIGN §3a).
+
+:func:`run_until_converged` runs ``num_chains ≥ 2`` (default 4) chains from over-dispersed
+starts (each a uniform lattice point of the prior's box, or a prior draw for an unbounded
+prior; ``α``, when it has a hyperprior, starts from a hyperprior draw), adapts the lattice
+step during warm-up, then extends all chains together until every coordinate's
+rank-normalised split R-hat is at most ``rhat_max`` and its bulk ESS at least ``ess_min``
+(:mod:`birl.inference.convergence`), or until ``max_samples`` iterations per chain. The
+first round draws ``num_samples`` iterations per chain; each further round doubles the
+length (so the last check's draws are at least half of all draws). The result records which
+criterion stopped the run and the diagnostics of every check.
+
+The chains are the compiled program of :func:`birl.experiments.checkpoint.run_policywalk`
+(one compilation per setting and block size), driven round by round.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from birl.experiments.checkpoint import (
+    PolicyWalkRun,
+    _compiled,
+    _count,
+    _demo_leaves,
+)
+from birl.inference import ExactSolver
+from birl.inference.convergence import ConvergenceSummary, summarise_convergence
+from birl.models import Demonstrations, Problem
+
+__all__ = ["ConvergedRun", "NotConvergedWarning", "run_until_converged"]
+
+
+class NotConvergedWarning(UserWarning):
+    """A posterior whose chains did not meet the R-hat/ESS thresholds."""
+
+
+class ConvergedRun(NamedTuple):
+    """The outcome of :func:`run_until_converged`."""
+
+    run: PolicyWalkRun
+    """The draws of every chain (``run.reward``: (chain, draw, S)) and their stats."""
+    summary: ConvergenceSummary
+    """Worst R-hat and least bulk ESS of the final draws against the thresholds."""
+    stopped_by: str
+    """``"converged"`` or ``"cap"`` (``max_samples`` reached first)."""
+    num_samples: int
+    """Iterations per chain after warm-up."""
+    history: tuple
+    """``(num_samples, rhat_max, ess_bulk_min)`` of every check, in order."""
+    step_size: np.ndarray
+    """(chain, S) — the frozen lattice steps of each chain."""
+
+    @property
+    def converged(self) -> bool:
+        return self.stopped_by == "converged"
+
+
+def _draws_for_check(reward: np.ndarray, alpha: np.ndarray | None) -> np.ndarray:
+    if alpha is None:
+        return reward
+    return np.concatenate([reward, alpha[..., None]], axis=-1)
+
+
+def run_until_converged(
+    model,
+    problem: Problem,
+    demos: Demonstrations,
+    *,
+    rng_key,
+    num_warmup: int = 5000,
+    num_samples: int = 20000,
+    max_samples: int = 320000,
+    num_chains: int = 4,
+    thinning: int = 10,
+    rhat_max: float = 1.05,
+    ess_min: float = 400,
+    step_size: float = 0.1,
+    adapt_step_size=True,
+    target_accept_prob: float = 0.3,
+    solver=None,
+    warn: bool = True,
+    callback: Callable[[int, ConvergenceSummary], None] | None = None,
+    **model_kwargs,
+) -> ConvergedRun:
+    """Run PolicyWalk chains until they have mixed, or to a cap (see the module docstring).
+
+    Parameters
+    ----------
+    model, problem, demos
+        As :func:`birl.experiments.checkpoint.run_policywalk`.
+    rng_key : jax.Array
+        Chain ``c`` starts from ``jax.random.split(rng_key, num_chains)[c]``.
+    num_warmup : int
+        Warm-up iterations per chain (the step adapts, then is frozen).
+    num_samples : int
+        Iterations per chain of the first round; a multiple of ``thinning``.
+    max_samples : int
+        Cap on the iterations per chain after warm-up.
+    num_chains : int
+        At least 2; 4 or more is the protocol.
+    thinning : int
+        Every ``thinning``-th iteration is recorded.
+    rhat_max, ess_min : float
+        The thresholds (DESIGN §3a: 1.05 and 400 for PolicyWalk).
+    warn : bool
+        Emit a :class:`NotConvergedWarning` naming the worst R-hat and ESS when the cap
+        stopped the run.
+    callback : callable, optional
+        ``callback(num_samples, summary)`` after every check.
+    **model_kwargs
+        The model's keyword arguments (``prior``, ``r_max``, ``alpha``, …).
+
+    Examples
+    --------
+    >>> import jax, numpy as np
+    >>> from birl.models import Demonstrations, Problem, birl_model
+    >>> T = np.zeros((2, 2, 2)); T[:, 0, 0] = 1.0; T[:, 1, 1] = 1.0
+    >>> problem = Problem.from_tabular(T, gamma=0.9)
+    >>> demos = Demonstrations(states=np.array([0, 1, 1]), actions=np.array([1, 1, 1]))
+    >>> out = run_until_converged(birl_model, problem, demos, rng_key=jax.random.key(0),
+    ...                           num_warmup=500, num_samples=4000, thinning=2, step_size=0.5,
+    ...                           alpha=2.0)
+    >>> out.stopped_by, out.run.reward.shape[0]
+    ('converged', 4)
+    """
+    start = time.perf_counter()
+    if not isinstance(problem, Problem):
+        raise TypeError(f"problem must be a birl Problem; got {type(problem).__name__}")
+    if not isinstance(demos, Demonstrations):
+        raise TypeError(f"demos must be birl Demonstrations; got {type(demos).__name__}")
+    num_warmup = _count("num_warmup", num_warmup, 0)
+    num_samples = _count("num_samples", num_samples, 1)
+    max_samples = _count("max_samples", max_samples, 1)
+    num_chains = _count("num_chains", num_chains, 2)
+    thinning = _count("thinning", thinning, 1)
+    if num_samples % thinning:
+        raise ValueError(f"num_samples ({num_samples}) must be a multiple of thinning ({thinning})")
+    if max_samples < num_samples:
+        raise ValueError(
+            f"max_samples ({max_samples}) must be at least num_samples ({num_samples})"
+        )
+    if not (np.isfinite(rhat_max) and rhat_max >= 1.0):
+        raise ValueError(f"rhat_max must be a number >= 1; got {rhat_max!r}")
+    if not (np.isfinite(ess_min) and ess_min > 0):
+        raise ValueError(f"ess_min must be a positive number; got {ess_min!r}")
+    solver = ExactSolver() if solver is None else solver
+    block = num_samples // thinning
+    leaves = _demo_leaves(problem, demos)
+    options = {
+        "step_size": float(step_size),
+        "adapt_step_size": adapt_step_size,
+        "target_accept_prob": float(target_accept_prob),
+    }
+    comp = _compiled(model, problem, solver, options, leaves, model_kwargs, block)
+    leaves = tuple(jnp.asarray(x) for x in leaves)
+    keys = list(jax.random.split(rng_key, num_chains))
+
+    states, accept = [], np.zeros(num_chains)
+    for c in range(num_chains):
+        st = comp.init(keys[c], leaves, num_warmup)
+        if num_warmup:
+            st, acc, _, _ = comp.collect(st, leaves, 1, num_warmup)
+            accept[c] += float(acc)
+        states.append(st)
+    has_alpha = "alpha" in states[0].z
+    rewards = [[] for _ in range(num_chains)]
+    alphas = [[] for _ in range(num_chains)]
+    stats = [{f: [] for f in comp.fields} for _ in range(num_chains)]
+
+    def extend(blocks: int):
+        for c in range(num_chains):
+            for _ in range(blocks):
+                st, acc, rew, sts = comp.collect(states[c], leaves, block, thinning)
+                states[c] = st
+                accept[c] += float(acc)
+                rewards[c].append(np.asarray(rew["reward"]))
+                if has_alpha:
+                    alphas[c].append(np.asarray(rew["alpha"]))
+                for f in comp.fields:
+                    stats[c][f].append(np.asarray(sts[f]))
+
+    done, history = 0, []
+    blocks = 1
+    while True:
+        extend(blocks)
+        done += blocks * num_samples
+        reward = np.stack([np.concatenate(r) for r in rewards])
+        alpha = np.stack([np.concatenate(a) for a in alphas]) if has_alpha else None
+        summary = summarise_convergence(
+            _draws_for_check(reward, alpha), rhat_max=rhat_max, ess_min=ess_min
+        )
+        history.append((done, summary.rhat_max, summary.ess_bulk_min))
+        if callback is not None:
+            callback(done, summary)
+        if summary.converged:
+            stopped = "converged"
+            break
+        blocks = min(done, max_samples - done) // num_samples
+        if blocks < 1:
+            stopped = "cap"
+            break
+    iterations = np.full(num_chains, num_warmup + done)
+    run = PolicyWalkRun(
+        reward=reward,
+        alpha=alpha,
+        sample_stats={
+            f: np.stack([np.concatenate(stats[c][f]) for c in range(num_chains)])
+            for f in comp.fields
+        },
+        acceptance_rate=accept / iterations,
+        num_solver_calls=np.array([int(st.num_solver_calls) for st in states]),
+        num_iterations=iterations,
+        resumed_iterations=0,
+        wall_time=time.perf_counter() - start,
+    )
+    if stopped == "cap" and warn:
+        warnings.warn(
+            f"PolicyWalk posterior {summary.message()} after {done} iterations per chain "
+            f"(max_samples={max_samples}); its figures are not a converged posterior",
+            NotConvergedWarning,
+            stacklevel=2,
+        )
+    return ConvergedRun(
+        run=run,
+        summary=summary,
+        stopped_by=stopped,
+        num_samples=done,
+        history=tuple(history),
+        step_size=np.stack([np.asarray(st.steps) for st in states]),
+    )

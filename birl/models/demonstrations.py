@@ -12,6 +12,20 @@ from birl.models.problem import Problem
 __all__ = ["Demonstrations"]
 
 
+def _numeric(name: str, value, what: str) -> np.ndarray:
+    """``np.asarray(value)`` if it holds numbers (bool, int, float), else a ``TypeError``."""
+    a = np.asarray(value)
+    if a.dtype.kind == "O":  # a list mixing numbers and None, say
+        try:
+            a = a.astype(float)
+        except (TypeError, ValueError):
+            pass
+    ok = "iuf" if name == "states" else "biuf"
+    if a.dtype.kind not in ok:
+        raise TypeError(f"{name} must be an array of {what}; got dtype {a.dtype}")
+    return a
+
+
 @dataclass(frozen=True, eq=False)
 class Demonstrations:
     """Demonstrated ``(state, action)`` pairs.
@@ -24,17 +38,28 @@ class Demonstrations:
         Integer action indices for a discrete problem; real actions (an angle, an
         acceleration) for a continuous one.
 
-    The pairs are checked against a :class:`Problem` by :meth:`validate` (the model calls
-    it): states in ``[0, S)``, discrete actions in ``[0, A)``, continuous actions finite and
-    inside the action space's bounds.
+    Both must be numeric arrays (``TypeError`` naming the array otherwise, e.g. for strings);
+    states integer-valued. The pairs are checked against a :class:`Problem` by
+    :meth:`validate` (the model calls it): states in ``[0, S)``, discrete actions in
+    ``[0, A)``, continuous actions finite and inside the action space's bounds.
+
+    Examples
+    --------
+    >>> d = Demonstrations(states=np.array([[0, 1, 1]]), actions=np.array([[1, 0, 0]]))
+    >>> d.shape, d.num_pairs
+    ((1, 3), 3)
+    >>> Demonstrations(states=np.array(["0", "1"]), actions=np.array([0, 1]))
+    Traceback (most recent call last):
+    ...
+    TypeError: states must be an array of integers; got dtype <U1
     """
 
     states: np.ndarray
     actions: np.ndarray
 
     def __post_init__(self):
-        s = np.asarray(self.states)
-        a = np.asarray(self.actions)
+        s = _numeric("states", self.states, "integers")
+        a = _numeric("actions", self.actions, "numbers")
         if s.shape != a.shape:
             raise ValueError(
                 f"states and actions must have the same shape; got states {s.shape} and "
@@ -47,6 +72,8 @@ class Demonstrations:
         if not np.issubdtype(s.dtype, np.integer):
             if not np.all(np.isfinite(s)) or np.any(s != np.round(s)):
                 raise ValueError(f"states must be integers; got dtype {s.dtype}")
+            if np.any(np.abs(s) > 2**62):
+                raise ValueError(f"states must be integers in the int64 range; got max {s.max()}")
             s = s.astype(np.int64)
         object.__setattr__(self, "states", s)
         object.__setattr__(self, "actions", a)
@@ -116,6 +143,17 @@ class Demonstrations:
             a = np.asarray(a, dtype=float)
             means = np.asarray(problem.means, dtype=float)
             out = problem.action_space.log_density(a[:, None], means[None, :], problem.sigma)
-            return out.astype(np.float32 if problem.transition.dtype == jnp.float32 else float)
+            with np.errstate(over="ignore"):  # below float32's range: −inf, caught below
+                out = out.astype(np.float32 if problem.transition.dtype == jnp.float32 else float)
+            dead = ~np.any(np.isfinite(out), axis=1)
+            if np.any(dead):  # every candidate gives it density 0: the likelihood is −inf
+                i = int(np.argmax(dead))
+                raise ValueError(
+                    f"demonstration action {a[i]} at pair {i} has density 0 (log −inf in "
+                    f"{out.dtype}) under every candidate N(mean, sigma={problem.sigma:g}²); "
+                    "the likelihood would be −inf for every reward. Use a larger sigma or "
+                    "candidates nearer the demonstrated actions"
+                )
+            return out
         onehot = np.arange(problem.num_actions)[None, :] == np.asarray(a, dtype=np.int64)[:, None]
         return np.where(onehot, 0.0, -np.inf)

@@ -29,6 +29,36 @@ __all__ = ["ActionSpace", "Problem"]
 
 _ROW_SUM_TOL = 1e-4
 _TWO_PI = 2.0 * math.pi
+#: Images ``a + m·width`` summed per unit of ``sigma / width`` in the wrapped normal: with
+#: ``M = max(3, ceil(7.5 σ / W))`` images on each side the truncated sum integrates to 1 within
+#: ``2 Φ(−(M + ½) W / σ) < 1e-12`` over one turn.
+_IMAGES_PER_TURN = 7.5
+
+
+def _number(name: str, value) -> float:
+    """``float(value)``, or an error naming the parameter (strings, None, arrays, bools)."""
+    if isinstance(value, bool | np.bool_) or isinstance(value, str | bytes):
+        raise TypeError(f"{name} must be a number; got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number; got {value!r}") from None
+
+
+def _numeric_array(name: str, value, *, allow_bool: bool = False) -> np.ndarray:
+    """``value`` as a float array, or an error naming the parameter (strings, objects...)."""
+    a = np.asarray(value)
+    if a.dtype.kind == "f":
+        return a  # float32 stays float32
+    if a.dtype.kind in ("iub" if allow_bool else "iu"):
+        return a.astype(float)
+    if a.dtype.kind == "O":  # e.g. a ragged list or numbers mixed with None
+        try:
+            return a.astype(float)
+        except (TypeError, ValueError):
+            pass
+    shown = f" ({value!r})" if a.size <= 4 else ""
+    raise TypeError(f"{name} must be an array of numbers; got dtype {a.dtype}{shown}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -43,6 +73,13 @@ class ActionSpace:
         If true the interval wraps around (an angle on ``[0, 2π)``); actions are taken modulo
         ``high - low`` and candidate densities are wrapped normals. Otherwise actions outside
         the bounds are invalid input and a simulator clips sampled actions to the bounds.
+
+    Raises
+    ------
+    TypeError
+        A bound that is not a number, or ``circular`` not a bool.
+    ValueError
+        Bounds not finite, ``low >= high``, or a width ``high − low`` that overflows.
     """
 
     low: float
@@ -50,12 +87,19 @@ class ActionSpace:
     circular: bool = False
 
     def __post_init__(self):
-        object.__setattr__(self, "low", float(self.low))
-        object.__setattr__(self, "high", float(self.high))
+        object.__setattr__(self, "low", _number("ActionSpace low", self.low))
+        object.__setattr__(self, "high", _number("ActionSpace high", self.high))
+        if not isinstance(self.circular, bool | np.bool_):
+            raise TypeError(f"ActionSpace circular must be True or False; got {self.circular!r}")
+        object.__setattr__(self, "circular", bool(self.circular))
         if not (np.isfinite(self.low) and np.isfinite(self.high)) or not self.low < self.high:
             raise ValueError(
                 f"ActionSpace needs finite bounds with low < high; got low={self.low}, "
                 f"high={self.high}"
+            )
+        if not np.isfinite(self.high - self.low):
+            raise ValueError(
+                f"ActionSpace width high - low overflows; got low={self.low}, high={self.high}"
             )
 
     @classmethod
@@ -73,8 +117,12 @@ class ActionSpace:
         On a circle the grid is ``low + width · k / num`` (no duplicate end point); on an
         interval it is ``linspace(low, high, num)`` (both end points included).
         """
+        if isinstance(num, bool | np.bool_) or not isinstance(num, int | np.integer):
+            if not (isinstance(num, float | np.floating) and float(num).is_integer()):
+                raise TypeError(f"number of candidates must be an integer >= 1; got {num!r}")
         if int(num) < 1:
             raise ValueError(f"number of candidates must be >= 1, got {num}")
+        num = int(num)
         if self.circular:
             return self.low + self.width * np.arange(num) / num
         return np.linspace(self.low, self.high, int(num))
@@ -86,32 +134,65 @@ class ActionSpace:
             return self.low + xp.mod(a - self.low, self.width)
         return xp.clip(a, self.low, self.high)
 
+    def check_sigma(self, sigma, name: str = "sigma") -> float:
+        """``sigma`` as a float if it is a valid candidate standard deviation, else an error.
+
+        It must be a finite number ``> 0``; on a circle also ``≤ width``: wider, the wrapped
+        normal is uniform to within ``exp(−2π²) ≈ 3e-9`` and the candidates are
+        indistinguishable.
+        """
+        s = _number(name, sigma)
+        if not (np.isfinite(s) and s > 0):
+            raise ValueError(f"{name} must be a positive, finite number; got {sigma!r}")
+        if self.circular and s > self.width:
+            raise ValueError(
+                f"{name} = {s:g} exceeds the width {self.width:g} of the circular action space; "
+                f"expected 0 < {name} <= {self.width:g} (wider, the wrapped normal is uniform "
+                "within 3e-9 and every candidate has the same density)"
+            )
+        return s
+
     def log_density(self, a, mean, sigma):
         """Log density of ``a`` under ``N(mean, sigma²)`` (wrapped on a circle).
 
-        The wrapped normal is summed over the images ``a + m·width`` for ``|m| ≤ 3``, which
-        is exact to float precision for ``sigma ≤ width / 4``. Broadcasts ``a`` against
-        ``mean``; numpy in, numpy out (so constant data stays out of compiled code), jax
-        arrays otherwise.
+        On a circle of width ``W`` the wrapped normal ``Σ_m φ_σ(a − mean + m·W)`` is summed
+        over ``|m| ≤ M`` images, ``M = max(3, ⌈7.5 σ / W⌉)``: the truncated density integrates
+        to 1 within ``2 Φ(−(M + ½) W / σ) < 1e-12`` over a turn for every valid ``σ``
+        (``0 < σ ≤ W``, :meth:`check_sigma`); ``M = 3`` for ``σ ≤ 0.4 W``. On an interval it
+        is the untruncated normal density (the bounds clip sampled actions, they do not
+        renormalise the density). Broadcasts ``a`` against ``mean``; numpy in, numpy out (so
+        constant data stays out of compiled code), jax arrays otherwise.
+
+        Examples
+        --------
+        >>> space = ActionSpace.angle()
+        >>> a = np.linspace(0.0, 2 * np.pi, 20001)
+        >>> dens = np.exp(space.log_density(a, np.array(1.0), 5.0))
+        >>> round(float(np.trapezoid(dens, a)), 6)
+        1.0
         """
+        sigma = self.check_sigma(sigma)
         on_host = isinstance(a, np.ndarray | float) and isinstance(mean, np.ndarray | float)
         xp, lse = (np, np_logsumexp) if on_host else (jnp, logsumexp)
         diff = xp.asarray(a) - xp.asarray(mean)
         norm = math.log(sigma * math.sqrt(_TWO_PI))
-        if self.circular:
-            diff = xp.mod(diff + 0.5 * self.width, self.width) - 0.5 * self.width
-            shifts = xp.arange(-3, 4) * self.width
-            z = (diff[..., None] + shifts) / sigma
-            return lse(-0.5 * z**2, axis=-1) - norm
-        return -0.5 * (diff / sigma) ** 2 - norm
+        with np.errstate(over="ignore"):  # z² beyond float range: density 0, log −inf
+            if self.circular:
+                m = max(3, math.ceil(_IMAGES_PER_TURN * sigma / self.width))
+                diff = xp.mod(diff + 0.5 * self.width, self.width) - 0.5 * self.width
+                shifts = xp.arange(-m, m + 1) * self.width
+                z = (diff[..., None] + shifts) / sigma
+                return lse(-0.5 * z**2, axis=-1) - norm
+            return -0.5 * (diff / sigma) ** 2 - norm
 
     def sample(self, rng: np.random.Generator, mean, sigma, size=None) -> np.ndarray:
         """Draw actions from ``N(mean, sigma²)`` mapped onto the space (numpy)."""
+        sigma = self.check_sigma(sigma)
         return self.wrap(np.asarray(rng.normal(mean, sigma, size=size), dtype=float))
 
 
 def _check_transition(transition: np.ndarray) -> np.ndarray:
-    t = np.asarray(transition)
+    t = _numeric_array("transition", transition, allow_bool=True)
     if t.ndim != 3 or t.shape[0] != t.shape[2]:
         raise ValueError(
             f"transition must have shape (S, A, S) with the same number of states on the "
@@ -139,7 +220,10 @@ def _check_transition(transition: np.ndarray) -> np.ndarray:
 
 
 def _check_gamma(gamma) -> float:
-    g = float(gamma)
+    try:
+        g = _number("gamma", gamma)
+    except TypeError:
+        raise TypeError(f"gamma must be a number in [0, 1); got {gamma!r}") from None
     if not 0.0 <= g < 1.0:
         raise ValueError(f"gamma must lie in [0, 1); got {gamma}")
     return g
@@ -221,35 +305,44 @@ class Problem:
         object.__setattr__(self, "local_transition", jnp.asarray(t_u))
         object.__setattr__(self, "_dense", nbr.shape[-1] * 4 > t.shape[0])
         if self.action_space is not None:
+            sp = self.action_space
+            if not isinstance(sp, ActionSpace):
+                raise TypeError(f"action_space must be an ActionSpace; got {type(sp).__name__}")
             if self.means is None or self.sigma is None:
                 raise ValueError("a continuous problem needs candidate means and sigma")
-            means = np.asarray(self.means, dtype=float)
+            means = _numeric_array("means", self.means).astype(float)
             if means.shape != (t.shape[1],):
                 raise ValueError(
                     f"means must have shape (K,) = ({t.shape[1]},) to match transition; "
                     f"got {means.shape}"
                 )
-            sp = self.action_space
-            if not sp.circular and np.any((means < sp.low) | (means > sp.high)):
+            if not np.all(np.isfinite(means)):
+                k = int(np.argmax(~np.isfinite(means)))
+                raise ValueError(f"candidate means must be finite; got means[{k}] = {means[k]}")
+            if np.any((means < sp.low) | (means > sp.high)):
+                hint = " (map them onto the circle with action_space.wrap)" if sp.circular else ""
                 raise ValueError(
                     f"candidate means must lie in [{sp.low}, {sp.high}]; got "
-                    f"min {means.min()}, max {means.max()}"
+                    f"min {means.min()}, max {means.max()}{hint}"
                 )
-            if not float(self.sigma) > 0:
-                raise ValueError(f"sigma must be positive; got {self.sigma}")
             object.__setattr__(self, "means", jnp.asarray(means))
-            object.__setattr__(self, "sigma", float(self.sigma))
+            object.__setattr__(self, "sigma", sp.check_sigma(self.sigma))
         elif self.means is not None or self.sigma is not None:
             raise ValueError("means/sigma given without an action_space; pass action_space=")
         if self.features is not None:
-            f = np.asarray(self.features, dtype=float)
+            f = _numeric_array("features", self.features, allow_bool=True).astype(float)
             if f.ndim == 1:
                 f = f[:, None]
             if f.ndim != 2 or f.shape[0] != t.shape[0]:
                 raise ValueError(
                     f"features must have shape (S, F) with S = {t.shape[0]}; got {f.shape}"
                 )
+            if not np.all(np.isfinite(f)):
+                s, j = np.argwhere(~np.isfinite(f))[0]
+                raise ValueError(f"features must be finite; got features[{s}, {j}] = {f[s, j]}")
             object.__setattr__(self, "features", f)
+        if not isinstance(self.info, dict):
+            raise TypeError(f"info must be a dict; got {type(self.info).__name__}")
 
     # ----------------------------------------------------------------- constructors
     @classmethod
@@ -273,6 +366,22 @@ class Problem:
 
         ``transition[s, k, s']`` is the (exact or estimated) probability of ``s'`` after an
         action drawn from candidate ``k`` in ``s``.
+
+        ``means`` must be finite numbers inside ``[low, high]`` of ``action_space`` (on a
+        circle too: map them with ``action_space.wrap``); ``sigma`` a finite number ``> 0``,
+        at most the circle's width on a circle (:meth:`ActionSpace.check_sigma`); ``gamma``
+        a number in ``[0, 1)``. Otherwise ``ValueError`` (``TypeError`` for a value that is
+        not a number, e.g. a string), naming the parameter.
+
+        Examples
+        --------
+        >>> T = np.full((1, 2, 1), 1.0)
+        >>> Problem.continuous(T, action_space=ActionSpace.angle(), means=[0.0, np.pi])
+        Problem(continuous, S=1, K=2, gamma=0.9, sigma=0.1)
+        >>> Problem.continuous(T, action_space=ActionSpace.angle(), means=[0.0, np.nan])
+        Traceback (most recent call last):
+        ...
+        ValueError: candidate means must be finite; got means[1] = nan
         """
         return cls(
             transition,

@@ -27,6 +27,14 @@ __all__ = ["MonteCarloTransitionModel", "Simulator"]
 Simulator = Callable[[np.ndarray, np.ndarray, np.random.Generator], np.ndarray]
 
 
+def _count(name: str, value) -> int:
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
+        raise TypeError(f"{name} must be an integer >= 1; got {value!r}")
+    if value < 1:
+        raise ValueError(f"{name} must be an integer >= 1; got {value}")
+    return int(value)
+
+
 class MonteCarloTransitionModel:
     """Counts of simulated transitions for a growing set of candidate distributions.
 
@@ -66,12 +74,11 @@ class MonteCarloTransitionModel:
         samples_per_candidate: int = 200,
         rng: np.random.Generator,
     ):
-        if int(num_states) < 1:
-            raise ValueError(f"num_states must be >= 1; got {num_states}")
-        if not float(sigma) > 0:
-            raise ValueError(f"sigma must be positive; got {sigma}")
-        if int(samples_per_candidate) < 1:
-            raise ValueError(f"samples_per_candidate must be >= 1; got {samples_per_candidate}")
+        if not isinstance(action_space, ActionSpace):
+            raise TypeError(f"action_space must be an ActionSpace; got {type(action_space)}")
+        num_states = _count("num_states", num_states)
+        sigma = action_space.check_sigma(sigma)
+        samples_per_candidate = _count("samples_per_candidate", samples_per_candidate)
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy Generator; got {type(rng)}")
         self.simulator = simulator

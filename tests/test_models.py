@@ -180,7 +180,7 @@ def test_problem_rejects_bad_input():
             Problem.from_tabular(good, gamma=g)
     with pytest.raises(ValueError, match=r"means must have shape \(K,\) = \(2,\)"):
         Problem.continuous(good, action_space=ActionSpace.angle(), means=[0.0, 1.0, 2.0])
-    with pytest.raises(ValueError, match="sigma must be positive; got 0"):
+    with pytest.raises(ValueError, match="sigma must be a positive, finite number; got 0"):
         Problem.continuous(good, action_space=ActionSpace.angle(), means=[0.0, 1.0], sigma=0)
     with pytest.raises(ValueError, match=r"candidate means must lie in \[-1.0, 1.0\]"):
         Problem.continuous(good, action_space=ActionSpace(low=-1, high=1), means=[0.0, 2.0])
@@ -252,3 +252,58 @@ def test_policy_inverse_by_rows_matches_lapack(sparse):
     by_rows = np.asarray(jax.jit(policy_inverse_by_rows, static_argnums=0)(problem, policy))
     np.testing.assert_allclose(by_rows, exact, rtol=0, atol=2e-5 * np.abs(exact).max())
     np.testing.assert_allclose(by_rows, np.asarray(policy_inverse(problem, policy)), atol=1e-4)
+
+
+# ----------------------------------------------------------------- policy iteration always ends
+def _tie_problem(seed=3, num_states=4, num_actions=2):
+    t = np.random.default_rng(seed).dirichlet(np.ones(num_states), size=(num_states, num_actions))
+    return Problem.from_tabular(t.astype(np.float32), gamma=0.9)
+
+
+@pytest.mark.parametrize("scale", [1e3, 1e6, 1e9])
+def test_policy_iteration_ends_on_huge_float32_rewards(scale):
+    # A constant reward ties every candidate; float32 noise in V = 10·scale exceeds the
+    # switching tolerance, and plain policy iteration cycles until its cap 10·(S + K).
+    from birl.domains import objectworld
+
+    problem = objectworld.thesis(setting=2, seed=0).problem  # S = 25, K = 16
+    cap = 10 * (problem.num_states + problem.num_actions)
+    solve = jax.jit(lambda r: policy_iteration(problem, r, full_output=True))
+    out = solve(np.full(problem.num_states, scale, np.float32))
+    assert int(out.num_iter) <= problem.num_states + problem.num_actions + 60 < cap
+    assert np.all(np.isfinite(np.asarray(out.value)))
+    np.testing.assert_allclose(out.value, scale / (1 - 0.9), rtol=1e-4)
+    # Reported: the loop ended only once the tolerance was widened.
+    if int(out.num_iter) > problem.num_states + problem.num_actions:
+        assert not bool(out.converged) and float(out.tol) > 1e-5
+
+
+def test_policy_iteration_reports_and_warns_when_it_widens_its_tolerance():
+    p = _tie_problem()
+    r = np.full(4, 1e6, np.float32)
+    with pytest.warns(RuntimeWarning, match=r"policy iteration did not converge at tol=1e-05"):
+        pol, v, n = policy_iteration(p, r)
+    assert int(n) < 40 and pol.shape == (4,)
+    out = jax.jit(lambda r: policy_iteration(p, r, full_output=True))(r)
+    assert not bool(out.converged) and float(out.tol) > 1.0
+    np.testing.assert_array_equal(out.policy, pol)
+    # A hard cap is reported the same way.
+    with pytest.warns(RuntimeWarning, match="did not converge"):
+        policy_iteration(p, r, max_iter=2)
+    # An ordinary reward converges at the plain tolerance, silently.
+    ok = policy_iteration(p, np.array([1.0, -0.5, 0.0, 0.3], np.float32), full_output=True)
+    assert bool(ok.converged) and float(ok.tol) == pytest.approx(1e-5)
+    with pytest.raises(ValueError, match="max_iter and patience must be >= 1"):
+        policy_iteration(p, r, max_iter=0)
+
+
+def test_optimal_policy_and_evd_return_on_huge_rewards():
+    from birl.domains import objectworld
+    from birl.reports.metrics import evd, optimal_policy
+
+    world = objectworld.levine(n=8, determinism=0.7, seed=0)
+    r = np.full(world.num_states, 1e6)
+    pol = optimal_policy(world.problem, r)
+    assert pol.shape == (world.num_states,)
+    value = evd(world.problem, r, learned_reward=r)
+    assert np.isfinite(value) and abs(value) < 1e-6 * 1e7

@@ -3,6 +3,7 @@
 from birl.models.demonstrations import Demonstrations
 from birl.models.likelihood import PRIORS, birl_model, log_likelihood, reward_prior
 from birl.models.mdp import (
+    PolicyIterationResult,
     optimal_q,
     policy_evaluation,
     policy_inverse,
@@ -18,6 +19,7 @@ __all__ = [
     "ActionSpace",
     "Demonstrations",
     "MonteCarloTransitionModel",
+    "PolicyIterationResult",
     "Problem",
     "Simulator",
     "birl_model",

@@ -8,11 +8,17 @@ index per state), ``T_π[s, s'] = T[s, π(s), s']``.
     V*(s) = max_k Q*(s, k)                        (value iteration)
 
 Policy iteration switches a state only when its advantage exceeds ``tol``, so ties never
-make it cycle; it stops when no state improves (then ``π`` is optimal up to ``tol``).
+make it cycle; it stops when no state improves (then ``π`` is optimal up to ``tol``). When
+the rounding noise of ``V`` exceeds ``tol`` (float32 rewards of order 10³ and more) the
+tolerance is widened after a patience, so the loop always ends (:func:`policy_iteration`).
 """
 
 from __future__ import annotations
 
+import warnings
+from typing import NamedTuple
+
+import jax
 import jax.numpy as jnp
 from jax import lax
 
@@ -23,6 +29,7 @@ __all__ = [
     "policy_evaluation",
     "policy_inverse",
     "policy_iteration",
+    "PolicyIterationResult",
     "value_iteration",
     "optimal_q",
     "improvement_tolerance",
@@ -84,39 +91,140 @@ def policy_evaluation(problem: Problem, policy, reward):
     return jnp.linalg.solve(a, reward)
 
 
-def policy_iteration(problem: Problem, reward, policy=None, *, max_iter: int | None = None):
+class PolicyIterationResult(NamedTuple):
+    """The outcome of :func:`policy_iteration` with ``full_output=True``."""
+
+    policy: jax.Array
+    """(S,) int32 — the returned policy."""
+    value: jax.Array
+    """(S,) — ``V^π`` of the returned policy."""
+    num_iter: jax.Array
+    """Improvement steps taken (evaluations of a policy)."""
+    converged: jax.Array
+    """Bool: no state improves by more than ``tol`` (``π`` optimal up to ``tol``). False when
+    the loop stopped at ``max_iter`` or only once its tolerance had been widened."""
+    tol: jax.Array
+    """The switching tolerance of the last step: ``tol``, or the widened one."""
+
+
+def policy_iteration(
+    problem: Problem,
+    reward,
+    policy=None,
+    *,
+    max_iter: int | None = None,
+    tol: float | None = None,
+    patience: int | None = None,
+    full_output: bool = False,
+):
     """Howard's policy iteration, warm-started from ``policy``.
+
+    Each step evaluates ``π`` exactly and switches every state whose advantage exceeds
+    ``tol`` to its greedy candidate; the loop ends when no state switches. In exact arithmetic
+    this terminates, but in floating point the advantages carry the rounding noise of ``V``
+    (≈ ``eps · max|V|``), and once that noise exceeds ``tol`` (e.g. float32 rewards of order
+    10³ and above, with ties between candidates) the policy can cycle for ever. So after
+    ``patience`` steps without convergence (far more than a solvable problem needs: policy
+    iteration converges in a handful of steps, at most about ``S`` on a corridor) the
+    tolerance is widened to ``max(tol, 16 · eps · max|V|)`` and doubled on every further
+    step. The loop then ends within a few dozen steps, with a policy optimal up to the
+    widened tolerance (reported, with ``converged=False``, by ``full_output``). Runs that
+    converge within ``patience`` steps are unaffected. ``max_iter`` is a hard cap on top.
+
+    Jit-able: the loop is a ``lax.while_loop``. Called outside ``jax.jit`` it warns
+    (:class:`RuntimeWarning`) when the result did not converge.
+
+    Parameters
+    ----------
+    problem : Problem
+    reward : array (S,)
+    policy : array (S,) of int, optional
+        Starting policy (default: candidate 0 everywhere).
+    max_iter : int, optional
+        Hard cap on the steps (default ``10·(S + K)``).
+    tol : float, optional
+        Advantage above which a state switches (default :func:`improvement_tolerance`).
+    patience : int, optional
+        Steps at ``tol`` before it is widened (default ``S + K``).
+    full_output : bool
+        Return a :class:`PolicyIterationResult` instead of ``(policy, value, num_iter)``.
 
     Returns
     -------
     policy : (S,) int32
     value : (S,) float, ``V^π`` of the returned policy
     num_iter : int, number of improvement steps taken
+
+    Examples
+    --------
+    A constant float32 reward of 10⁶ makes every candidate tie up to rounding noise (≈ 1 at
+    ``V = 10⁷``), which cycles at the plain tolerance; the tolerance is widened after
+    ``patience = S + K = 6`` steps and the loop ends:
+
+    >>> import numpy as np
+    >>> T = np.random.default_rng(3).dirichlet(np.ones(4), size=(4, 2))
+    >>> p = Problem.from_tabular(T.astype(np.float32), gamma=0.9)
+    >>> solve = jax.jit(lambda r: policy_iteration(p, r, full_output=True))
+    >>> out = solve(np.full(4, 1e6, np.float32))
+    >>> int(out.num_iter), bool(out.converged), float(out.tol) > 1.0
+    (7, False, True)
     """
     reward = jnp.asarray(reward, dtype=problem.transition.dtype)
     n, k = problem.num_states, problem.num_actions
     if policy is None:
         policy = jnp.zeros(n, dtype=jnp.int32)
-    max_iter = 10 * (n + k) if max_iter is None else max_iter
-    tol = improvement_tolerance(reward.dtype)
+    max_iter = 10 * (n + k) if max_iter is None else int(max_iter)
+    patience = n + k if patience is None else int(patience)
+    if max_iter < 1 or patience < 1:
+        raise ValueError(f"max_iter and patience must be >= 1; got {max_iter} and {patience}")
+    base_tol = improvement_tolerance(reward.dtype) if tol is None else float(tol)
+    if not base_tol >= 0:
+        raise ValueError(f"tol must be a number >= 0; got {tol}")
+    eps = float(jnp.finfo(reward.dtype).eps)
     s = jnp.arange(n)
 
+    def step_tol(v, it):
+        # ``it < patience``: the plain tolerance, so converging runs are unchanged.
+        widened = jnp.maximum(base_tol, 16.0 * eps * jnp.max(jnp.abs(v)))
+        widened = widened * jnp.exp2(jnp.asarray(it - patience, reward.dtype))
+        return jnp.where(it < patience, jnp.asarray(base_tol, reward.dtype), widened)
+
     def improve(carry):
-        pol, _, it, _ = carry
+        pol, _, it, _, _ = carry
         v = policy_evaluation(problem, pol, reward)
         q = problem.q_values(reward, v)
         adv = q - q[s, pol][:, None]
         best = jnp.argmax(q, axis=1).astype(jnp.int32)
-        switch = jnp.max(adv, axis=1) > tol
+        t = step_tol(v, it)
+        switch = jnp.max(adv, axis=1) > t
         new = jnp.where(switch, best, pol)
-        return new, v, it + 1, jnp.any(switch)
+        return new, v, it + 1, jnp.any(switch), t
 
     def cond(carry):
         return carry[3] & (carry[2] < max_iter)
 
-    init = (policy.astype(jnp.int32), jnp.zeros(n, reward.dtype), 0, jnp.array(True))
-    pol, _, it, _ = lax.while_loop(cond, improve, init)
-    return pol, policy_evaluation(problem, pol, reward), it
+    init = (
+        policy.astype(jnp.int32),
+        jnp.zeros(n, reward.dtype),
+        0,
+        jnp.array(True),
+        jnp.asarray(base_tol, reward.dtype),
+    )
+    pol, _, it, switching, last_tol = lax.while_loop(cond, improve, init)
+    value = policy_evaluation(problem, pol, reward)
+    converged = ~switching & (last_tol <= base_tol)
+    if not isinstance(converged, jax.core.Tracer) and not bool(converged):
+        warnings.warn(
+            f"policy iteration did not converge at tol={base_tol:g} in {int(it)} steps "
+            f"(max |V| = {float(jnp.max(jnp.abs(value))):.3g}, {reward.dtype} rounding noise "
+            f"≈ {eps * float(jnp.max(jnp.abs(value))):.2g}); the policy is optimal up to "
+            f"{float(last_tol):.3g} only. Rescale the reward or solve in float64",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    if full_output:
+        return PolicyIterationResult(pol, value, it, converged, last_tol)
+    return pol, value, it
 
 
 def value_iteration(problem: Problem, reward, *, tol: float = 1e-8, max_iter: int = 10_000):

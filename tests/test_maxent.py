@@ -242,3 +242,52 @@ def test_fit_maxent_errors():
         fit_maxent(problem, demos, np.ones((4, 2)), rng_key=key, restarts=0)
     with pytest.raises(TypeError, match="needs birl Demonstrations"):
         fit_maxent(problem, (np.array([0]), np.array([0])), np.ones((4, 2)), rng_key=key)
+
+
+def test_fit_maxent_l1_zeroes_weak_features_and_meets_the_subgradient_condition(x64):
+    rng = np.random.default_rng(8)
+    phi = rng.normal(size=(16, 4))
+    problem = grid_problem(4, phi)
+    demos = sample_soft_demos(problem, phi @ np.array([2.0, 0.0, 0.0, 0.0]), rng, 10, 5)
+    plain = fit_maxent(problem, demos, rng_key=jax.random.key(3))
+    l1 = 2.0
+    fit = fit_maxent(problem, demos, rng_key=jax.random.key(3), l1=l1)
+    assert fit.converged
+    assert np.sum(np.abs(fit.weights)) < np.sum(np.abs(plain.weights))
+    assert np.any(fit.weights == 0.0) and np.all(plain.weights != 0.0)
+    # Optimality of L(Φw) − l1‖w‖₁: ∇L = l1·sign(w) where w ≠ 0, |∇L| ≤ l1 where w = 0.
+    counts = state_action_counts(problem, demos)
+    p64 = problem.replace(transition=np.asarray(problem.transition, np.float64))
+    grad = np.asarray(
+        jax.grad(lambda w: maxent_objective(p64, counts, phi, w))(jnp.asarray(fit.weights))
+    )
+    nz = fit.weights != 0
+    np.testing.assert_allclose(grad[nz], l1 * np.sign(fit.weights[nz]), atol=1e-3)
+    assert np.all(np.abs(grad[~nz]) <= l1 + 1e-3)
+    # The objective reported is the penalised one.
+    assert fit.objective == pytest.approx(fit.log_likelihood - l1 * np.abs(fit.weights).sum())
+    huge = fit_maxent(problem, demos, rng_key=jax.random.key(3), l1=100.0)
+    np.testing.assert_array_equal(huge.weights, 0.0)
+
+
+def test_fit_maxent_warns_when_it_does_not_converge():
+    rng = np.random.default_rng(8)
+    phi = rng.normal(size=(16, 2))
+    problem = grid_problem(4, phi)
+    demos = sample_soft_demos(problem, phi @ np.array([2.0, 0.0]), rng, 10, 5)
+    with pytest.warns(RuntimeWarning, match=r"fit_maxent did not converge.*max_iter=2.*l2= or l1="):
+        fit = fit_maxent(problem, demos, rng_key=jax.random.key(3), max_iter=2)
+    assert not fit.converged
+
+
+def test_fit_maxent_rejects_bad_penalties():
+    rng = np.random.default_rng(9)
+    problem = random_problem(rng, 4, 3)
+    demos = Demonstrations(np.array([0, 1]), np.array([0, 2]))
+    key = jax.random.key(0)
+    with pytest.raises(ValueError, match=r"l1 must be a number >= 0; got -1"):
+        fit_maxent(problem, demos, np.ones((4, 2)), rng_key=key, l1=-1.0)
+    with pytest.raises(ValueError, match=r"l1 must be a number >= 0; got nan"):
+        fit_maxent(problem, demos, np.ones((4, 2)), rng_key=key, l1=float("nan"))
+    with pytest.raises(TypeError, match=r"l2 must be a number >= 0; got 'abc'"):
+        fit_maxent(problem, demos, np.ones((4, 2)), rng_key=key, l2="abc")

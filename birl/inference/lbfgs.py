@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -76,6 +77,7 @@ def minimize_lbfgs(
     max_fun: int = 4000,
     history: int = 100,
     has_aux: bool = False,
+    bounds=None,
 ) -> LBFGSResult:
     """Minimise a function of a pytree with SciPy's L-BFGS-B (no bounds).
 
@@ -100,6 +102,10 @@ def minimize_lbfgs(
         4000).
     history : int
         Stored correction pairs (minFunc's default is 100).
+    bounds : sequence of (low, high), optional
+        Box constraints on the flattened parameters (``None`` for an open side), passed to
+        L-BFGS-B; the gradient test then uses the projected gradient (zero where a bound
+        is active and the gradient points out of the box).
 
     A non-finite value (e.g. a failed Cholesky factorisation) is returned to the optimiser as
     ``+inf`` with a zero gradient, which makes its line search step back.
@@ -107,6 +113,16 @@ def minimize_lbfgs(
     flat0, unravel = ravel_pytree(init_params)
     dtype = flat0.dtype
     last = {}
+    if bounds is not None:
+        lo = np.array([-np.inf if b[0] is None else b[0] for b in bounds], dtype=np.float64)
+        hi = np.array([np.inf if b[1] is None else b[1] for b in bounds], dtype=np.float64)
+        if lo.shape != flat0.shape:
+            raise ValueError(f"bounds has {len(lo)} pairs; expected {flat0.size}")
+
+    def projected(x, grad):
+        if bounds is None:
+            return grad
+        return np.where(((x <= lo) & (grad > 0)) | ((x >= hi) & (grad < 0)), 0.0, grad)
 
     def fun(x):
         out, grad = value_and_grad(unravel(jnp.asarray(x, dtype)))
@@ -114,7 +130,7 @@ def minimize_lbfgs(
         grad = np.asarray(ravel_pytree(grad)[0], dtype=np.float64)
         if not (np.isfinite(value) and np.all(np.isfinite(grad))):
             return np.inf, np.zeros_like(grad)
-        last["x"], last["g1"] = np.array(x), float(np.abs(grad).sum())
+        last["x"], last["g1"] = np.array(x), float(np.abs(projected(x, grad)).sum())
         return value, grad
 
     def callback(intermediate_result):
@@ -132,6 +148,7 @@ def minimize_lbfgs(
         jac=True,
         method="L-BFGS-B",
         callback=callback,
+        bounds=bounds,
         options=dict(
             maxiter=int(max_iter),
             maxfun=int(max_fun),
@@ -193,6 +210,16 @@ def _float64_problem(problem: Problem, x64: bool) -> Problem:
     return problem.replace(transition=np.asarray(problem.transition, dtype=np.float64))
 
 
+def _penalty(name, value) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number >= 0; got {value!r}") from None
+    if not (np.isfinite(v) and v >= 0):
+        raise ValueError(f"{name} must be a number >= 0; got {value}")
+    return v
+
+
 def _check_count(name, value, low):
     if int(value) != value or int(value) < low:
         raise ValueError(f"{name} must be an integer >= {low}; got {value}")
@@ -241,7 +268,7 @@ class MaxEntResult(NamedTuple):
     log_likelihood: float
     """``Σ μ log π`` at ``w``."""
     objective: float
-    """The maximised ``log likelihood − ½ l2 ‖w‖²``."""
+    """The maximised ``log likelihood − ½ l2 ‖w‖² − l1 ‖w‖₁``."""
     restart_objectives: np.ndarray
     """(restarts,) — the objective each restart reached."""
     num_evaluations: int
@@ -259,12 +286,13 @@ def fit_maxent(
     *,
     rng_key,
     l2: float = 0.0,
+    l1: float = 0.0,
     restarts: int = 1,
     max_iter: int = 2000,
     tol: float = 1e-5,
     x64: bool = True,
 ) -> MaxEntResult:
-    """MaxEnt IRL (Ziebart et al. 2008): maximise ``L(Φ w) − ½ l2 ‖w‖²`` over ``w``.
+    """MaxEnt IRL (Ziebart et al. 2008): maximise ``L(Φ w) − ½ l2 ‖w‖² − l1 ‖w‖₁`` over ``w``.
 
     The likelihood is the discounted soft-value-iteration model of
     :mod:`birl.models.maxent`; ``w`` starts uniform on ``[0, 1]^F`` (as in the reference
@@ -284,6 +312,17 @@ def fit_maxent(
         Key for the starting points.
     l2 : float
         Weight of the Gaussian penalty (0: maximum likelihood).
+    l1 : float
+        Weight of the L1 (Laplace) penalty, which sets weak features' weights to exactly 0.
+        Optimised without a kink: ``w = u − v`` with ``u, v ≥ 0`` under L-BFGS-B's bounds,
+        the penalty ``l1 Σ (u + v)`` then being linear.
+
+    Without a penalty the maximum likelihood need not exist: when the demonstrations are
+    explained ever better by ever larger weights (a deterministic-looking expert, many
+    features on a large grid) the weights grow until a cap. A fit that stops at a cap
+    (``converged=False``) emits a :class:`RuntimeWarning` naming the cap and the size of
+    the weights; ``l2`` or ``l1`` > 0 makes the objective strongly concave or bounded and
+    the fit converge.
     restarts : int
         Random starts.
     max_iter, tol : int, float
@@ -305,8 +344,8 @@ def fit_maxent(
     start = time.perf_counter()
     features, counts = _prepare(problem, demos, features, "fit_maxent")
     restarts = _check_count("restarts", restarts, 1)
-    if not (np.isfinite(l2) and l2 >= 0):
-        raise ValueError(f"l2 must be a number >= 0; got {l2}")
+    l2 = _penalty("l2", l2)
+    l1 = _penalty("l1", l1)
     with _context(x64):
         prob = _float64_problem(problem, x64)
         dtype = prob.transition.dtype
@@ -315,22 +354,45 @@ def fit_maxent(
 
         arrays, static = prob._arrays()
 
+        num_features = phi.shape[1]
+
         def vg(w):
-            return _maxent_value_and_grad(w, arrays, mu, phi, l2=float(l2), **static)
+            return _maxent_value_and_grad(w, arrays, mu, phi, l2=l2, **static)
+
+        def vg_split(uv):  # w = u − v, u, v ≥ 0: the L1 penalty l1 Σ(u + v) is linear
+            value, grad = vg(uv[:num_features] - uv[num_features:])
+            return value + l1 * jnp.sum(uv), jnp.concatenate([grad, -grad]) + l1
 
         keys = jax.random.split(rng_key, restarts)
-        runs = [
-            minimize_lbfgs(
-                vg,
-                jax.random.uniform(k, (phi.shape[1],), dtype),
-                max_iter=max_iter,
-                tol=tol,
-            )
-            for k in keys
-        ]
+        runs = []
+        for k in keys:
+            w0 = jax.random.uniform(k, (num_features,), dtype)
+            if l1:
+                run = minimize_lbfgs(
+                    vg_split,
+                    jnp.concatenate([w0, jnp.zeros_like(w0)]),
+                    max_iter=max_iter,
+                    tol=tol,
+                    bounds=[(0.0, None)] * (2 * num_features),
+                )
+                uv = np.asarray(run.params, dtype=np.float64)
+                run = run._replace(params=uv[:num_features] - uv[num_features:])
+            else:
+                run = minimize_lbfgs(vg, w0, max_iter=max_iter, tol=tol)
+            runs.append(run)
         best = min(runs, key=lambda r: r.value)
         w = np.asarray(best.params, dtype=np.float64)
-        ll = -best.value + 0.5 * l2 * float(np.sum(w**2))
+        ll = -best.value + 0.5 * l2 * float(np.sum(w**2)) + l1 * float(np.sum(np.abs(w)))
+    if not best.converged:
+        warnings.warn(
+            f"fit_maxent did not converge: L-BFGS stopped with {best.message!r} after "
+            f"{best.num_iter} iterations (max_iter={max_iter}, tol={tol:g}); the weights reach "
+            f"max |w| = {np.max(np.abs(w)):.3g}. Without a penalty the maximum-likelihood "
+            "weights may not exist (they grow without bound); pass l2= or l1= > 0, or raise "
+            "max_iter",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     return MaxEntResult(
         reward=features @ w,
         weights=w,

@@ -304,12 +304,19 @@ def linear_reward(features, weights) -> jax.Array:
     return features @ weights
 
 
-def maxent_objective(problem: Problem, counts, features, weights, *, l2: float = 0.0, **svi):
-    """MaxEnt IRL's penalised log likelihood ``L(Φ w) − ½ l2 ‖w‖²`` (to maximise).
+def maxent_objective(
+    problem: Problem, counts, features, weights, *, l2: float = 0.0, l1: float = 0.0, **svi
+):
+    """MaxEnt IRL's penalised log likelihood ``L(Φ w) − ½ l2 ‖w‖² − l1 ‖w‖₁`` (to maximise).
 
-    ``l2 = 0`` is Ziebart's (and Levine's ``maxentrun.m`` default) maximum likelihood; a
-    positive ``l2`` is a Gaussian prior ``w ~ N(0, I / l2)`` (MAP).
+    ``l2 = l1 = 0`` is Ziebart's (and Levine's ``maxentrun.m`` default) maximum likelihood; a
+    positive ``l2`` is a Gaussian prior ``w ~ N(0, I / l2)``, a positive ``l1`` a Laplace
+    prior of scale ``1 / l1`` (MAP; not differentiable where a weight is 0:
+    :func:`birl.inference.lbfgs.fit_maxent` optimises it over ``w = u − v``, ``u, v ≥ 0``).
     """
     weights = jnp.asarray(weights)
     reward = linear_reward(features, weights)
-    return maxent_log_likelihood(problem, counts, reward, **svi) - 0.5 * l2 * jnp.sum(weights**2)
+    penalty = 0.5 * l2 * jnp.sum(weights**2)
+    if l1:
+        penalty = penalty + l1 * jnp.sum(jnp.abs(weights))
+    return maxent_log_likelihood(problem, counts, reward, **svi) - penalty

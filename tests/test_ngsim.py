@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 import gzip
+import warnings
 import zoneinfo
 
 import numpy as np
@@ -152,6 +153,25 @@ MALFORMED = {
         lambda L: L.__setitem__(2, _field(L[2], 13, "6.5")),
         r"bad\.txt line 3: non-integer value 6\.5 in column Lane_ID \(field 14\)",
     ),
+    "negative": (
+        lambda L: L.__setitem__(5, _field(L[5], 11, "-21.9")),
+        r"bad\.txt line 6: negative value -21\.9 in column v_Vel \(field 12\); expected a "
+        r"value >= 0",
+    ),
+    "negative_more": (
+        lambda L: L.__setitem__(7, _field(L[7], 0, "-5")),
+        r"bad\.txt line 8: negative value -5 in column Vehicle_ID \(field 1\)",
+    ),
+    "out_of_range": (
+        lambda L: L.__setitem__(3, _field(L[3], 13, "0")),
+        r"bad\.txt line 4: value 0 out of range in column Lane_ID \(field 14\); expected 1\.\.8 on "
+        r"the freeways I-80 and US-101",
+    ),
+    "out_of_range_more": (
+        lambda L: L.__setitem__(12, _field(L[12], 10, "9")),
+        r"bad\.txt line 13: value 9 out of range in column v_Class \(field 11\); expected 1 "
+        r"\(motorcycle\), 2 \(automobile\) or 3 \(truck\)",
+    ),
     "frame_order": (
         lambda L: L.__setitem__(slice(9, 11), [L[10], L[9]]),
         r"bad\.txt line 11: frame 9 of vehicle 1 comes after frame 10; frames must increase",
@@ -192,18 +212,24 @@ def test_lenient_mode_counts_every_kind_and_warns(tmp_path, rng):
     lines[11] = _field(lines[11], 12, "inf")  # frame 11
     lines[2] = _field(lines[2], 13, "6.5")  # frame 2
     lines[9], lines[10] = lines[10], lines[9]  # frame 9 now after frame 10
+    lines[14] = _field(lines[14], 11, "-21.9")  # frame 14: negative speed
+    lines[16] = _field(lines[16], 10, "9")  # frame 16: vehicle class 9
+    lines[17] = _field(lines[17], 13, "0")  # frame 17: lane 0
     lines.insert(30, lines[25])  # vehicle 2: a duplicate (also backwards)
     path = _write_lines(tmp_path / "bad.txt", lines)
-    with pytest.warns(NGSIMFormatWarning, match=r"bad\.txt: skipped 6 malformed rows"):
+    with pytest.warns(NGSIMFormatWarning, match=r"bad\.txt: skipped 9 malformed rows"):
         back = read_ngsim(path, strict=False, chunk_bytes=101)
     assert back.attrs["skipped"] == dict(
-        column_count=1, non_numeric=1, nan=1, non_integer=1, frame_order=1, duplicate=1
-    )
+        column_count=1, non_numeric=1, nan=1, non_integer=1, negative=1, out_of_range=2,
+        frame_order=1, duplicate=1,
+    )  # fmt: skip
     assert back.attrs["skipped_lines"]["column_count"] == [7]
+    assert back.attrs["skipped_lines"]["negative"] == [15]
+    assert back.attrs["skipped_lines"]["out_of_range"] == [17, 18]
     assert back.attrs["skipped_lines"]["duplicate"] == [31]
-    assert len(back) == len(df) - 5  # the duplicate's original stays
+    assert len(back) == len(df) - 8  # the duplicate's original stays
     v1 = back.loc[back.vehicle_id == 1, "frame_id"].tolist()
-    assert v1 == [0, 1, 3, 5, 7, 8, 10, 12, 13, 14, 15, 16, 17, 18, 19]
+    assert v1 == [0, 1, 3, 5, 7, 8, 10, 12, 13, 15, 18, 19]
 
 
 def test_format_errors(tmp_path):
@@ -386,3 +412,65 @@ def test_write_ngsim_errors(tmp_path, rng):
         write_ngsim(df.assign(lane_id=np.where(df.index == 3, 6.5, 6)), tmp_path / "x.txt")
     with pytest.raises(ValueError, match=r"column v_vel row 0 is nan; need a finite number"):
         write_ngsim(df.assign(v_vel=np.nan), tmp_path / "x.txt")
+
+
+# ----------------------------------------------------------------------------- unreadable files
+@pytest.mark.parametrize("cut", [0.5, 0.9, 1.0])
+def test_truncated_or_corrupt_gzip_names_the_path(tmp_path, rng, cut):
+    clean = write_ngsim(frame(rng, n_veh=5, n_frames=800), tmp_path / "clean.txt.gz")
+    data = clean.read_bytes()
+    path = tmp_path / "bad.txt.gz"
+    if cut < 1:  # truncated: an interrupted download
+        path.write_bytes(data[: int(len(data) * cut)])
+        modes, what = (True, False), "truncated"
+    else:  # a flipped byte in the deflate stream: garbage rows, then a CRC or stream error
+        b = bytearray(data)
+        b[len(b) // 2] ^= 0xFF
+        path.write_bytes(bytes(b))
+        modes, what = (False,), "(truncated|corrupt)"
+        with pytest.raises(NGSIMFormatError, match=r"bad\.txt\.gz line \d+: "):
+            read_ngsim(path)  # strict: whichever comes first, a garbage row or the stream
+    for strict in modes:
+        message = rf"bad\.txt\.gz line \d+: the gzip stream is {what}"
+        with warnings.catch_warnings(), pytest.raises(NGSIMFormatError, match=message) as err:
+            warnings.simplefilter("ignore", NGSIMFormatWarning)
+            read_ngsim(path, strict=strict, chunk_bytes=4096)
+        assert err.value.kind == "corrupt" and err.value.source == str(path)
+        assert isinstance(err.value, ValueError)
+
+
+def test_gzip_magic_only_and_a_directory(tmp_path):
+    magic = tmp_path / "empty.gz"
+    magic.write_bytes(b"\x1f\x8b")
+    with pytest.raises(NGSIMFormatError, match=r"empty\.gz line 1: the gzip stream is"):
+        read_ngsim(magic)
+    (tmp_path / "dir.txt").mkdir()
+    with pytest.raises(IsADirectoryError, match=r"dir\.txt' is a directory") as err:
+        read_ngsim(tmp_path / "dir.txt")
+    assert str(tmp_path) in str(err.value) and isinstance(err.value, OSError)
+    with pytest.raises(FileNotFoundError, match="missing.txt"):
+        read_ngsim(tmp_path / "missing.txt")
+
+
+def test_arterial_lanes_are_not_held_to_the_freeway_range(tmp_path, rng):
+    df = frame(rng).assign(location=np.repeat(["lankershim", "us-101", "i-80"], 20))
+    df.loc[df.index < 20, "lane_id"] = 31  # a right-turn bay on Lankershim
+    lines = [CSV_HEADER]
+    for r in df.itertuples(index=False):
+        row = [r.vehicle_id, r.frame_id, r.total_frames, r.global_time, r.local_x, r.local_y,
+               r.global_x, r.global_y, r.v_length, r.v_width, r.v_class, r.v_vel, r.v_acc,
+               r.lane_id, "", "", "", "", "", "", r.preceding, r.following, r.space_headway,
+               r.time_headway, r.location]  # fmt: skip
+        lines.append(",".join(map(str, row)))
+    path = _write_lines(tmp_path / "mixed.csv", lines)
+    back = read_ngsim(path, smooth=False)
+    assert sorted(back.loc[back.location == "lankershim", "lane_id"].unique()) == [31]
+    lines[21] = lines[21].replace(",2,30.0,", ",2,-1.5,")  # us-101: a negative speed
+    lines[45] = lines[45].replace(",0.25,3,", ",0.25,9,")  # i-80: lane 9
+    path = _write_lines(tmp_path / "mixed.csv", lines)
+    with pytest.raises(NGSIMFormatError, match=r"line 22: negative value -1\.5 in column v_Vel"):
+        read_ngsim(path)
+    with pytest.warns(NGSIMFormatWarning):
+        back = read_ngsim(path, strict=False, smooth=False)
+    assert back.attrs["skipped"]["negative"] == 1 and back.attrs["skipped"]["out_of_range"] == 1
+    assert back.attrs["skipped_lines"]["out_of_range"] == [46]

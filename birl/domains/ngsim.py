@@ -42,22 +42,35 @@ other at one location form one session (``df.attrs["sessions"]`` lists them). Ro
 by ``(location, session, vehicle_id, frame_id)`` (CSV) or ``(vehicle_id, frame_id)`` (raw).
 
 Validation reports the file name and the 1-based line number: wrong column count, a
-non-numeric field, NaN/inf, a non-integer id, frames going backwards within a vehicle (raw
-format; the CSV export is unordered), a duplicate ``(vehicle, frame)`` row. ``strict=True``
-raises :class:`NGSIMFormatError`; ``strict=False`` drops the offending rows, counts them by
-kind in ``df.attrs["skipped"]`` (first line numbers in ``df.attrs["skipped_lines"]``) and
-emits an :class:`NGSIMFormatWarning`. Row-level problems are raised as the stream reaches
-them; the cross-row checks (order, duplicates) run once the file has been read.
+non-numeric field, NaN/inf, a non-integer id, a physically impossible value (kind
+``"negative"``: a negative id, frame count, speed, vehicle length/width or headway — the
+columns of :data:`NON_NEGATIVE`; kind ``"out_of_range"``: ``v_Class`` other than 1–3, or
+``Lane_ID`` outside 1–8 on the freeways — every raw-text file, CSV rows of I-80 and US-101 —
+where 1 is the leftmost lane, 6 the I-80 rightmost mainline lane, 7 its on-ramp, and on
+US-101 6–8 the auxiliary lane, on- and off-ramp; negative elsewhere, as the arterials number
+turn bays 11, 12, 31, ...), frames going backwards within a vehicle (raw format; the CSV
+export is unordered), a duplicate ``(vehicle, frame)`` row. ``strict=True`` raises
+:class:`NGSIMFormatError`; ``strict=False`` drops the offending rows, counts them by kind in
+``df.attrs["skipped"]`` (first line numbers in ``df.attrs["skipped_lines"]``) and emits an
+:class:`NGSIMFormatWarning`. Row-level problems are raised as the stream reaches them; the
+cross-row checks (order, duplicates) run once the file has been read.
+
+A file that cannot be read as a whole raises in either mode, naming its path: a directory
+(:class:`IsADirectoryError`), a truncated or corrupt gzip stream (:class:`NGSIMFormatError`
+of kind ``"corrupt"``, with the line the stream broke at).
 """
 
 from __future__ import annotations
 
 import csv
 import datetime as dt
+import errno
+import functools
 import gzip
 import io
 import re
 import warnings
+import zlib
 from collections.abc import Iterator
 from importlib import resources
 from pathlib import Path
@@ -66,9 +79,9 @@ import numpy as np
 import pandas as pd
 
 __all__ = [
-    "A_CLIP_FT", "COLUMNS", "FRAME_S", "NGSIMFormatError", "NGSIMFormatWarning", "RAW_COLUMNS",
-    "SKIP_KINDS", "TIMEZONE", "UNITS", "read_ngsim", "read_pairs", "smooth_kinematics",
-    "write_ngsim",
+    "A_CLIP_FT", "COLUMNS", "FREEWAY_LANES", "FRAME_S", "NGSIMFormatError", "NGSIMFormatWarning",
+    "NON_NEGATIVE", "RAW_COLUMNS", "SKIP_KINDS", "TIMEZONE", "UNITS", "V_CLASSES", "read_ngsim",
+    "read_pairs", "smooth_kinematics", "write_ngsim",
 ]  # fmt: skip
 
 RAW_COLUMNS = (
@@ -83,7 +96,17 @@ ZONE_COLUMNS = ("o_zone", "d_zone", "int_id", "section_id", "direction", "moveme
 FRAME_S = 0.1
 A_CLIP_FT = 11.2
 TIMEZONE = "America/Los_Angeles"
-SKIP_KINDS = ("column_count", "non_numeric", "nan", "non_integer", "frame_order", "duplicate")
+SKIP_KINDS = ("column_count", "non_numeric", "nan", "non_integer", "negative", "out_of_range",
+              "frame_order", "duplicate")  # fmt: skip
+#: Columns whose values cannot be negative (ids, counts, speed, sizes, headways).
+NON_NEGATIVE = ("vehicle_id", "frame_id", "total_frames", "v_length", "v_width", "v_vel",
+                "preceding", "following", "space_headway", "time_headway")  # fmt: skip
+#: ``v_Class``: 1 motorcycle, 2 automobile, 3 truck.
+V_CLASSES = (1, 2, 3)
+#: ``Lane_ID`` on the freeways (I-80: 1–6 mainline, 7 on-ramp; US-101: 1–5, 6 auxiliary,
+#: 7 on-ramp, 8 off-ramp).
+FREEWAY_LANES = (1, 8)
+_FREEWAYS = ("i80", "us101")
 _FT, _FPS, _FPS2, _NONE = "ft", "ft/s", "ft/s^2", "-"
 UNITS = {
     "vehicle_id": _NONE, "frame_id": "frame (0.1 s)", "total_frames": "frames",
@@ -132,15 +155,35 @@ class _Report:
 
 
 def _open(path: Path):
+    if path.is_dir():
+        raise IsADirectoryError(
+            errno.EISDIR, f"read_ngsim needs a trajectory file; {str(path)!r} is a directory"
+        )
     with open(path, "rb") as fh:
         magic = fh.read(2)
     return gzip.open(path, "rb") if magic == b"\x1f\x8b" else open(path, "rb")
 
 
-def _blocks(fh, chunk_bytes: int) -> Iterator[bytes]:
+def _read(fh, size: int, path: Path, lines_done) -> bytes:
+    """``fh.read(size)``; a broken gzip stream raises :class:`NGSIMFormatError` naming ``path``."""
+    try:
+        return fh.read(size)
+    except (EOFError, gzip.BadGzipFile, zlib.error) as err:
+        what = "truncated" if isinstance(err, EOFError) else "corrupt"
+        raise NGSIMFormatError(
+            str(path),
+            lines_done() + 1,
+            "corrupt",
+            f"the gzip stream is {what} ({type(err).__name__}: {err}); the file is damaged "
+            "or incomplete, e.g. an interrupted download: fetch or decompress it again",
+        ) from err
+
+
+def _blocks(fh, chunk_bytes: int, read=None) -> Iterator[bytes]:
     """Blocks of whole lines (each ends with ``\\n``) read from ``fh`` once, in order."""
+    read = fh.read if read is None else read
     tail = b""
-    while data := fh.read(chunk_bytes):
+    while data := read(chunk_bytes):
         data = tail + data
         cut = data.rfind(b"\n") + 1
         tail = data[cut:]
@@ -253,6 +296,33 @@ def _parse_block(buf, lines, fmt, names, report) -> pd.DataFrame:
     if "location" in use:
         m = df["location"].isna().to_numpy() & (code == 0)
         code[m], where[m] = 2, len(cols)
+    # physical ranges, on the rows that passed the checks above
+    kinds += ("negative", "out_of_range")
+    freeway = np.ones(len(df), dtype=bool)
+    if "location" in use:
+        loc = df["location"].fillna("").str.lower().str.replace(r"[^a-z0-9]", "", regex=True)
+        freeway = loc.isin(_FREEWAYS).to_numpy()
+    lo_lane, hi_lane = FREEWAY_LANES
+    expect = {}
+    for j, col in enumerate(cols):
+        if col not in NON_NEGATIVE and col not in ("v_class", "lane_id"):
+            continue
+        v = df[col].to_numpy(dtype=float)
+        m = (code == 0) & (v < 0)
+        code[m], where[m] = kinds.index("negative") + 1, j
+        if col == "v_class":
+            bad = ~np.isin(v, V_CLASSES)
+            expect[col] = lambda r: "1 (motorcycle), 2 (automobile) or 3 (truck)"
+        elif col == "lane_id":
+            bad = freeway & ((v < lo_lane) | (v > hi_lane))
+            expect[col] = lambda r: (
+                f"{lo_lane}..{hi_lane} on the freeways I-80 and US-101 (1 = leftmost; on I-80 "
+                "6 = rightmost mainline lane, 7 = on-ramp)"
+            )
+        else:
+            continue
+        m = (code == 0) & bad
+        code[m], where[m] = kinds.index("out_of_range") + 1, j
     for k, kind in enumerate(kinds, start=1):
         rows = np.flatnonzero(code == k)
 
@@ -260,11 +330,16 @@ def _parse_block(buf, lines, fmt, names, report) -> pd.DataFrame:
             r = rows[i]
             col = (cols + ["location"])[where[r]]
             name = RAW_COLUMNS[COLUMNS.index(col)] if col in COLUMNS else col
-            what = {"non_numeric": "non-numeric value", "nan": "missing or non-finite value",
-                    "non_integer": "non-integer value"}[kind]  # fmt: skip
             val = raw_text[col].iloc[r] if col in raw_text else df[col].iloc[r]
             val = repr(val) if isinstance(val, str) else str(val)
-            return f"{what} {val} in column {name} (field {names.index(col) + 1})"
+            where_ = f"in column {name} (field {names.index(col) + 1})"
+            if kind == "negative":
+                return f"negative value {val} {where_}; expected a value >= 0"
+            if kind == "out_of_range":
+                return f"value {val} out of range {where_}; expected {expect[col](r)}"
+            what = {"non_numeric": "non-numeric value", "nan": "missing or non-finite value",
+                    "non_integer": "non-integer value"}[kind]  # fmt: skip
+            return f"{what} {val} {where_}"
 
         report.flag(kind, lines[rows], detail)
     ok = code == 0
@@ -364,7 +439,11 @@ def read_ngsim(
     Raises
     ------
     NGSIMFormatError
-        A malformed row (``strict=True``): ``"<file> line <n>: expected 18 columns, got 17"``.
+        A malformed row (``strict=True``): ``"<file> line <n>: expected 18 columns, got 17"``;
+        in either mode, a truncated or corrupt gzip stream (kind ``"corrupt"``, the full path
+        as ``source``).
+    IsADirectoryError
+        ``path`` is a directory.
     ValueError
         An unrecognised format, or no row left after the ``location``/``period`` filters.
 
@@ -383,7 +462,8 @@ def read_ngsim(
     seen_locations: set[str] = set()
     fmt, names, offset, rows_read = None, None, 0, 0
     with _open(path) as fh:
-        for block in _blocks(fh, chunk_bytes):
+        read = functools.partial(_read, fh, path=path, lines_done=lambda: offset)
+        for block in _blocks(fh, chunk_bytes, read):
             if fmt is None:  # blank lines, then a header or the first data line
                 block = block.removeprefix(b"\xef\xbb\xbf") if offset == 0 else block
                 n_blank, pos, first = _first_line(block)

@@ -54,6 +54,7 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
+from birl import require_extra
 from birl.experiments.folder import (
     MANIFEST_FORMAT,
     RunFolder,
@@ -485,6 +486,9 @@ def run_experiment(
         another configuration.
     SchedulerUnreachable
         ``scheduler`` cannot be read or does not answer within ``scheduler_timeout``.
+    birl.MissingExtraError
+        ``workers > 0`` or a ``scheduler`` without dask and distributed installed (the
+        ``experiments`` extra).
     """
     start = time.perf_counter()
     load_start = _load_average()
@@ -498,6 +502,13 @@ def run_experiment(
         raise ValueError(f"workers must be an integer >= 0; got {workers!r}")
     if isinstance(root_seed, bool) or not isinstance(root_seed, int | np.integer) or root_seed < 0:
         raise ValueError(f"root_seed must be an integer >= 0; got {root_seed!r}")
+    if scheduler is not None or workers > 0:
+        require_extra(
+            "a sweep on Dask workers",
+            ("dask", "distributed"),
+            "experiments",
+            hint="or run the trials in this process with workers=0 (birl experiment --workers 0)",
+        )
     scheduler_timeout = _check_timeout(scheduler_timeout)
     overrides = dict(method_configs or {})
     unknown = sorted(set(overrides) - set(methods))

@@ -71,9 +71,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import torch
 from jax import lax
 
+from birl import require_extra
 from birl.inference import trpo_kernel as tk
 from birl.inference.exact import SolveInfo
 from birl.inference.trpo_kernel import (
@@ -84,6 +84,22 @@ from birl.inference.trpo_kernel import (
     trpo_policy_value,
 )
 from birl.models.problem import Problem
+
+require_extra("the TRPO solver (solver='trpo', method birl-trpo)", ("torch",), "trpo")
+
+
+class _LazyTorch:
+    """``torch``, imported on its first use, so that importing this module (as the method
+    registry does to see whether TRPO is offered) does not load torch."""
+
+    def __getattr__(self, name):
+        import torch as module
+
+        globals()["torch"] = module
+        return getattr(module, name)
+
+
+torch = _LazyTorch()
 
 __all__ = [
     "IterationRecord",

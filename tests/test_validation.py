@@ -98,8 +98,10 @@ def test_action_space_grid_and_sigma_checks():
     rng = np.random.default_rng(0)
     with pytest.raises(ValueError, match="sigma must be a positive, finite number"):
         space.sample(rng, 0.0, np.inf)
-    # an interval has no upper bound on sigma
-    assert np.isfinite(ActionSpace(low=-1.0, high=1.0).log_density(0.0, 0.0, 50.0))
+    # an interval has no upper bound on sigma, and a huge one does not overflow
+    interval = ActionSpace(low=-1.0, high=1.0)
+    for sigma in (50.0, 1e300, 7e307):
+        assert np.isfinite(interval.log_density(np.array([0.0]), np.array([0.0]), sigma))
 
 
 @pytest.mark.parametrize("sigma", [0.05, 0.5, 1.5, 2.5, 4.0, 6.0, 2 * math.pi])

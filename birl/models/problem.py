@@ -176,6 +176,8 @@ class ActionSpace:
         xp, lse = (np, np_logsumexp) if on_host else (jnp, logsumexp)
         diff = xp.asarray(a) - xp.asarray(mean)
         norm = math.log(sigma * math.sqrt(_TWO_PI))
+        if not math.isfinite(norm):  # sigma near the float maximum: the product overflows
+            norm = math.log(sigma) + 0.5 * math.log(_TWO_PI)
         with np.errstate(over="ignore"):  # z² beyond float range: density 0, log −inf
             if self.circular:
                 m = max(3, math.ceil(_IMAGES_PER_TURN * sigma / self.width))

@@ -6,6 +6,10 @@ STAMP := $(VENV)/.birl-installed
 
 .PHONY: setup demo test test-all bench lint clean
 
+# docstring examples run by `make test`, but for these slow (> 4 s each) modules
+SLOW_DOCTESTS := --ignore=birl/inference/nuts.py --ignore=birl/inference/trpo.py \
+	--ignore=birl/experiments/converge.py
+
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
@@ -20,6 +24,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
+	JAX_PLATFORMS=cpu MPLBACKEND=Agg $(BIN)/python -m pytest -q --doctest-modules birl $(SLOW_DOCTESTS)
 	$(BIN)/python -m pytest -q -m slow
 
 bench: $(STAMP)

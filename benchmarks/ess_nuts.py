@@ -1,0 +1,109 @@
+"""Minimum bulk ESS per second of NUTS (:func:`birl.inference.run_nuts`) on BIRL posteriors.
+
+Problems: Levine's Object-World with n = 16 (256 states, 5 actions, 16 × 8 demonstrated pairs)
+and the thesis Object-World setting 5 (100 states, 16 candidates, 20 × 4 pairs). For each it
+prints
+
+* the cost of ``log p(D | R)`` and its gradient by ``jax.grad`` through
+  :func:`birl.models.optimal_q` (policy iteration) and through
+  :func:`birl.inference.differentiable_q` (its implicit derivative), both compiled;
+* NUTS: chains × (warm-up + draws), the sampling seconds (compilation excluded; warm-up
+  included, all chains on one core, one after the other), NUTS iterations per second, mean
+  leapfrog steps, the worst split R-hat and the minimum bulk ESS over the reward's states,
+  and min-ESS per second.
+
+Usage::
+
+    python benchmarks/ess_nuts.py [--problems levine16 thesis5] [--warmup 500] [--samples 1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from birl.domains import objectworld
+from birl.inference import differentiable_q, run_nuts
+from birl.models import log_likelihood, optimal_q
+from birl.reports.diagnostics import run_diagnostics
+
+PROBLEMS = {
+    "levine16": lambda seed: objectworld.levine(n=16, seed=seed),
+    "thesis5": lambda seed: objectworld.thesis(setting=5, seed=seed),
+}
+
+
+def _per_call(fn, x, repeats=200):
+    jax.block_until_ready(fn(x))
+    start = time.perf_counter()
+    for _ in range(repeats):
+        out = fn(x)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - start) / repeats
+
+
+def gradient_costs(problem, demos, alpha):
+    """Seconds per compiled ``value_and_grad`` of the log likelihood, by solver."""
+    r = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, problem.num_states))
+    r = r.astype(problem.transition.dtype)
+    out = {}
+    for name, q_fn in (("jax.grad(optimal_q)", optimal_q), ("differentiable_q", differentiable_q)):
+        fn = jax.jit(
+            jax.value_and_grad(
+                lambda r, q_fn=q_fn: log_likelihood(problem, demos, q_fn(problem, r), alpha)
+            )
+        )
+        out[name] = _per_call(fn, r)
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=list(PROBLEMS))
+    ap.add_argument("--warmup", type=int, default=500)
+    ap.add_argument("--samples", type=int, default=1000)
+    ap.add_argument("--chains", type=int, default=4)
+    ap.add_argument("--alpha", type=float, default=5.0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1000])
+    args = ap.parse_args(argv)
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}; alpha = {args.alpha}")
+    for name in args.problems:
+        for seed in args.seeds:
+            world = PROBLEMS[name](seed)
+            problem = world.problem.replace(features=None, info={})
+            demos = world.demonstrations(jax.random.key(seed))
+            costs = gradient_costs(problem, demos, args.alpha)
+            print(f"\n{name} (seed {seed}): {problem}, {demos.num_pairs} pairs")
+            for k, v in costs.items():
+                print(f"  log-likelihood value+gradient, {k:20s} {1e3 * v:8.3f} ms")
+            run = run_nuts(
+                problem,
+                demos,
+                rng_key=jax.random.key(seed),
+                num_warmup=args.warmup,
+                num_samples=args.samples,
+                num_chains=args.chains,
+                alpha=args.alpha,
+            )
+            diag = run_diagnostics({"reward": run.reward})
+            iters = args.chains * (args.warmup + args.samples)
+            steps = float(np.mean(run.sample_stats["num_steps"]))
+            print(
+                f"  NUTS {args.chains} x ({args.warmup} + {args.samples}): compile "
+                f"{run.compile_time:.1f} s, sampling {run.sampling_time:.1f} s, "
+                f"{iters / run.sampling_time:.1f} it/s, {steps:.1f} leapfrog steps/it, "
+                f"{int(run.sample_stats['diverging'].sum())} divergences"
+            )
+            print(
+                f"  worst R-hat {diag['rhat_max']:.4f}, min bulk ESS {diag['ess_bulk_min']:.0f}, "
+                f"min tail ESS {diag['ess_tail_min']:.0f}; min-ESS/s "
+                f"{diag['ess_bulk_min'] / run.sampling_time:.1f}"
+            )
+
+
+if __name__ == "__main__":
+    main()

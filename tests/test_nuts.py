@@ -1,0 +1,218 @@
+"""NUTS through the implicit derivative of ``Q*``: the derivative, and the posterior it samples."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from numpyro.infer.util import log_density
+
+from birl.inference import differentiable_q, nuts_model, run_nuts
+from birl.inference.nuts import expect_transpose
+from birl.models import ActionSpace, Demonstrations, Problem, birl_model, optimal_q
+from birl.reports.diagnostics import run_diagnostics
+
+
+@pytest.fixture
+def x64():
+    with jax.enable_x64(True):
+        yield
+
+
+def _random_problem(rng, num_states, num_actions, *, sparse=False, continuous=False, gamma=0.9):
+    t = rng.random((num_states, num_actions, num_states)) ** 4
+    if sparse:  # successors s-1, s, s+1, s+2 on a ring: U = 4 of S, a sparse problem
+        mask = np.zeros(t.shape, bool)
+        for s in range(num_states):
+            mask[s, :, [(s + d) % num_states for d in (-1, 0, 1, 2)]] = True
+        t = t * mask
+    t /= t.sum(-1, keepdims=True)
+    if continuous:
+        space = ActionSpace(low=-1.0, high=1.0)
+        means = space.grid(num_actions)
+        return Problem.continuous(t, action_space=space, means=means, sigma=0.3, gamma=gamma)
+    return Problem.from_tabular(t, gamma=gamma)
+
+
+CASES = [
+    ("dense", dict(num_states=5, num_actions=3)),
+    ("sparse", dict(num_states=20, num_actions=3, sparse=True)),
+    ("continuous", dict(num_states=6, num_actions=5, continuous=True)),
+]
+
+
+@pytest.mark.parametrize("solver", ["iterative", "lu"])
+@pytest.mark.parametrize("name,kw", CASES, ids=[c[0] for c in CASES])
+def test_custom_derivative_matches_autodiff_and_finite_differences(x64, rng, name, kw, solver):
+    problem = _random_problem(rng, **kw)
+    assert problem._dense == (name != "sparse")
+    r = jnp.asarray(rng.uniform(-1, 1, problem.num_states))
+    ct = jnp.asarray(rng.normal(size=(problem.num_states, problem.num_actions)))
+
+    def loss(q_fn):
+        return lambda r: jnp.sum(ct * q_fn(problem, r))
+
+    fast = jax.jit(loss(lambda p, r: differentiable_q(p, r, solver=solver)))
+    np.testing.assert_allclose(
+        differentiable_q(problem, r, solver=solver), optimal_q(problem, r), atol=1e-9
+    )
+    g_fast = np.asarray(jax.grad(fast)(r))
+    # jax.grad through policy iteration: the derivative of the final exact policy evaluation
+    g_ref = jax.jit(jax.grad(loss(optimal_q)))(r)
+    np.testing.assert_allclose(g_fast, g_ref, rtol=1e-8, atol=1e-8)
+    eps = 1e-6
+    steps = eps * jnp.eye(problem.num_states)
+    fd = jax.jit(jax.vmap(lambda e: (fast(r + e) - fast(r - e)) / (2 * eps)))(steps)
+    np.testing.assert_allclose(g_fast, np.asarray(fd), rtol=1e-5, atol=1e-6)
+
+
+def test_expect_transpose_is_the_adjoint_of_expect(x64, rng):
+    for problem in (_random_problem(rng, 5, 3), _random_problem(rng, 30, 2, sparse=True)):
+        v = jnp.asarray(rng.normal(size=problem.num_states))
+        g = jnp.asarray(rng.normal(size=(problem.num_states, problem.num_actions)))
+        lhs = jnp.sum(g * problem.expect(v))
+        np.testing.assert_allclose(lhs, expect_transpose(problem, g) @ v, rtol=1e-12)
+
+
+def test_custom_derivative_float32_and_jit(rng):
+    problem = _random_problem(rng, 30, 4, sparse=True)
+    r = jnp.asarray(rng.uniform(-1, 1, 30), jnp.float32)
+    q = jax.jit(differentiable_q, static_argnums=0)(problem, r)
+    assert q.dtype == jnp.float32
+    np.testing.assert_allclose(q, optimal_q(problem, r), atol=2e-4)
+    f = jax.jit(jax.grad(lambda r: jnp.sum(jnp.sin(differentiable_q(problem, r)))))
+    g_ref = jax.grad(lambda r: jnp.sum(jnp.sin(optimal_q(problem, r))))(r)
+    np.testing.assert_allclose(f(r), g_ref, rtol=1e-3, atol=1e-3)
+
+
+def test_errors_name_what_was_received(rng):
+    problem = _random_problem(rng, 4, 2)
+    with pytest.raises(ValueError, match=r"shape \(S,\) = \(4,\); got \(3,\)"):
+        differentiable_q(problem, jnp.zeros(3))
+    with pytest.raises(ValueError, match="unknown solver 'cg'"):
+        differentiable_q(problem, jnp.zeros(4), solver="cg")
+    with pytest.raises(TypeError, match="birl Problem"):
+        differentiable_q(np.zeros((4, 2, 4)), jnp.zeros(4))
+    demos = Demonstrations(states=np.array([0, 1]), actions=np.array([1, 0]))
+    with pytest.raises(ValueError, match="num_chains must be an integer >= 1; got 0"):
+        run_nuts(problem, demos, rng_key=jax.random.key(0), num_chains=0)
+    with pytest.raises(ValueError, match=r"target_accept_prob must lie in \(0, 1\); got 1.5"):
+        run_nuts(problem, demos, rng_key=jax.random.key(0), target_accept_prob=1.5)
+
+
+# --------------------------------------------------------------------------- posterior
+def _grid_posterior(problem, demos, axes, **model_kwargs):
+    """Posterior mean and sd per state by midpoint quadrature on the product grid ``axes``."""
+    grid = np.array(list(itertools.product(*axes)))
+    width = np.prod([a[1] - a[0] for a in axes])
+
+    def score_r(r):
+        kw = {**model_kwargs, "q_values": optimal_q(problem, r)}
+        return log_density(birl_model, (problem, demos), kw, {"reward": r})[0]
+
+    lp = np.asarray(jax.jit(jax.vmap(score_r))(jnp.asarray(grid)))
+    w = np.exp(lp - lp.max()) * width
+    w /= w.sum()
+    mean = w @ grid
+    sd = np.sqrt(w @ (grid - mean) ** 2)
+    return mean, sd
+
+
+def _check_against_grid(run, mean, sd):
+    draws = run.reward
+    post_mean = draws.reshape(-1, draws.shape[-1]).mean(0)
+    post_sd = draws.reshape(-1, draws.shape[-1]).std(0)
+    diag = run_diagnostics({"reward": draws})
+    assert diag["rhat_max"] < 1.02
+    ess = diag["ess_bulk_min"]
+    assert ess > 400
+    assert not run.sample_stats["diverging"].any()
+    # Monte Carlo standard errors: of the mean sd/√ESS, of the sd ≈ sd·√((κ − 1)/(4·ESS))
+    # with κ ≤ 3 (the kurtosis of these box-bounded or near-Gaussian marginals), i.e.
+    # ≤ sd/√(2·ESS). 4 standard errors: a false alarm in < 1e-4 per coordinate; the grid's
+    # midpoint rule is accurate to O(h²) ≈ 1e-4 here.
+    np.testing.assert_allclose(post_mean, mean, atol=4 * np.max(sd) / np.sqrt(ess) + 1e-3)
+    np.testing.assert_allclose(post_sd, sd, atol=4 * np.max(sd) / np.sqrt(2 * ess) + 1e-3)
+
+
+def _held_out_mdp():
+    """3 states on a line, actions stay / right / left (90% success), γ = 0.8."""
+    t = np.zeros((3, 3, 3))
+    for s in range(3):
+        for a, d in enumerate((0, 1, -1)):
+            t[s, a, min(max(s + d, 0), 2)] += 0.9
+            t[s, a] += 0.1 / 3
+    return Problem.from_tabular(t, gamma=0.8)
+
+
+@pytest.mark.slow
+def test_nuts_matches_grid_posterior_uniform_prior():
+    problem = _held_out_mdp()
+    demos = Demonstrations(states=np.array([0, 1, 2, 2, 1]), actions=np.array([1, 1, 0, 0, 1]))
+    kw = dict(prior="uniform", r_max=1.0, alpha=2.0)
+    h = 2.0 / 60
+    axis = -1.0 + h * (np.arange(60) + 0.5)
+    mean, sd = _grid_posterior(problem, demos, [axis] * 3, **kw)
+    run = run_nuts(
+        problem, demos, rng_key=jax.random.key(0), num_warmup=500, num_samples=1500, **kw
+    )
+    assert run.reward.shape == (4, 1500, 3)
+    _check_against_grid(run, mean, sd)
+
+
+@pytest.mark.slow
+def test_nuts_matches_grid_posterior_gaussian_prior():
+    problem = _held_out_mdp()
+    demos = Demonstrations(states=np.array([0, 1, 2, 2]), actions=np.array([1, 1, 0, 0]))
+    kw = dict(prior="gaussian", sigma=0.5, alpha=3.0)
+    h = 5.0 / 60
+    axis = -2.5 + h * (np.arange(60) + 0.5)  # ±5 prior sd: the tails hold < 1e-6 of the mass
+    mean, sd = _grid_posterior(problem, demos, [axis] * 3, **kw)
+    run = run_nuts(
+        problem, demos, rng_key=jax.random.key(1), num_warmup=500, num_samples=1500, **kw
+    )
+    _check_against_grid(run, mean, sd)
+
+
+@pytest.mark.slow
+def test_nuts_matches_grid_posterior_continuous_actions():
+    # 2 states, 3 candidates N(μ_k, 0.3²) on [-1, 1]: candidate k moves to state k mod 2
+    space = ActionSpace(low=-1.0, high=1.0)
+    t = np.zeros((2, 3, 2))
+    for k in range(3):
+        t[:, k, k % 2] = 0.8
+        t[:, k, 1 - k % 2] = 0.2
+    problem = Problem.continuous(t, action_space=space, means=space.grid(3), sigma=0.3, gamma=0.9)
+    demos = Demonstrations(states=np.array([0, 0, 1, 1]), actions=np.array([0.1, 0.0, -0.9, 0.8]))
+    kw = dict(prior="uniform", r_max=1.0, alpha=3.0)
+    h = 2.0 / 200
+    axis = -1.0 + h * (np.arange(200) + 0.5)
+    mean, sd = _grid_posterior(problem, demos, [axis] * 2, **kw)
+    run = run_nuts(
+        problem, demos, rng_key=jax.random.key(2), num_warmup=500, num_samples=1500, **kw
+    )
+    _check_against_grid(run, mean, sd)
+
+
+def test_run_nuts_compiles_once_per_problem_and_shape():
+    problem = _held_out_mdp()
+    kw = dict(rng_key=jax.random.key(3), num_warmup=20, num_samples=10, num_chains=2, alpha=2.0)
+    d1 = Demonstrations(states=np.array([0, 1, 2]), actions=np.array([1, 1, 0]))
+    d2 = Demonstrations(states=np.array([2, 1, 0]), actions=np.array([0, 2, 1]))
+    first = run_nuts(problem, d1, **kw)
+    second = run_nuts(_held_out_mdp(), d2, **kw)  # same content, new demonstrations
+    assert first.compile_time > 0 and second.compile_time == 0.0
+    assert not np.allclose(first.reward, second.reward)
+    assert set(second.sample_stats) >= {"diverging", "num_steps", "accept_prob"}
+    assert second.step_size.shape == (2,)
+
+
+def test_nuts_model_runs_under_numpyro_mcmc():
+    from numpyro.infer import MCMC, NUTS
+
+    problem = _held_out_mdp()
+    demos = Demonstrations(states=np.array([0, 1]), actions=np.array([1, 1]))
+    mcmc = MCMC(NUTS(nuts_model), num_warmup=20, num_samples=10, progress_bar=False)
+    mcmc.run(jax.random.key(0), problem, demos, alpha=2.0)
+    assert mcmc.get_samples()["reward"].shape == (10, 3)

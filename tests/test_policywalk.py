@@ -101,10 +101,12 @@ def test_chain_records_every_iteration_and_stays_on_lattice():
     extra = mcmc.get_extra_fields(group_by_chain=True)
     for name in ("accept_prob", "is_accepted", "lp", "solver_called", "num_solver_calls"):
         assert extra[name].shape == (2, 500)
-    # Repeated samples appear. An iteration moves one coordinate by one step or none, then
-    # maybe every coordinate by one step together (the shift move): k = a·e_j + b·1.
+    # Repeated samples appear. An iteration moves one coordinate (by one step, or anywhere in
+    # the box by a redraw) or none, then maybe every coordinate by one step together (the
+    # shift move): k = a·e_j + b·1.
     k = np.round(np.diff(r, axis=1) / 0.25).astype(int).reshape(-1, 3)
-    assert all(any(np.sum(np.abs(row - b)) <= 1 for b in (-1, 0, 1)) for row in k)
+    assert all(any(np.count_nonzero(row - b) <= 1 for b in (-1, 0, 1)) for row in k)
+    assert np.any(np.abs(k).max(axis=1) >= 2)  # redraws jump
     assert np.any(np.all(k == 0, axis=1)) and np.any(k != 0)
     calls = np.asarray(extra["num_solver_calls"])
     assert np.all(np.diff(calls, axis=1) >= 0)

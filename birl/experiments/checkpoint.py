@@ -300,6 +300,18 @@ def _count(name: str, value, low: int) -> int:
     return int(value)
 
 
+def _positive_step(step_size) -> float:
+    if isinstance(step_size, bool):
+        raise TypeError(f"step_size must be a positive number; got {step_size!r}")
+    try:
+        step = float(step_size)
+    except (TypeError, ValueError):
+        raise TypeError(f"step_size must be a positive number; got {step_size!r}") from None
+    if not (np.isfinite(step) and step > 0):
+        raise ValueError(f"step_size must be a positive number; got {step_size!r}")
+    return step
+
+
 def _load_checkpoint(path: Path, signature: str):
     try:
         data = read_npz(path)
@@ -418,6 +430,7 @@ def run_policywalk(
             f"every chain records num_samples / thinning draws"
         )
     num_draws = num_samples // thinning
+    _positive_step(step_size)
     block = (
         num_draws if checkpoint_every is None else _count("checkpoint_every", checkpoint_every, 1)
     )

@@ -30,6 +30,7 @@ from birl.experiments.checkpoint import (
     _compiled,
     _count,
     _demo_leaves,
+    _positive_step,
 )
 from birl.inference import ExactSolver
 from birl.inference.convergence import ConvergenceSummary, summarise_convergence
@@ -151,6 +152,7 @@ def run_until_converged(
         raise ValueError(f"rhat_max must be a number >= 1; got {rhat_max!r}")
     if not (np.isfinite(ess_min) and ess_min > 0):
         raise ValueError(f"ess_min must be a positive number; got {ess_min!r}")
+    _positive_step(step_size)
     solver = ExactSolver() if solver is None else solver
     block = num_samples // thinning
     leaves = _demo_leaves(problem, demos)

@@ -18,7 +18,9 @@
 2   usage error: a bad option or argument, a path of the wrong kind (a folder where a file is
     expected, an output folder under a regular file), a run folder that another sweep holds
     (the message gives the holder's pid, host and start time) or that holds another
-    configuration, a ``--scheduler`` that does not answer within ``--scheduler-timeout``
+    configuration, a ``--scheduler`` that does not answer within ``--scheduler-timeout``, an
+    optional extra the command needs that is not installed (the message names the ``pip
+    install 'birl[...]'`` that installs it)
 ==  ==========================================================================================
 
 These expected errors end with one line ``error: ...`` on stderr that says what was wrong
@@ -26,12 +28,18 @@ These expected errors end with one line ``error: ...`` on stderr that says what 
 ``raise`` in birl, count as expected). Any other exception is a bug and keeps its traceback
 (exit status 1); ``birl --debug COMMAND`` prints the traceback of the expected errors too,
 with the same exit status. Ctrl-C ends with "aborted" and exit status 130. Warnings of birl
-(e.g. a bad file found and recomputed on resume) are one ``warning: ...`` line each.
+(e.g. a bad file found and recomputed on resume) are one ``warning: ...`` line each. An error
+raised by a check of birl's on an option's value names the option as it is typed
+(``--samples``, not the Python parameter ``num_samples``).
+
+``birl --version`` prints the version.
 """
 
 from __future__ import annotations
 
+import contextlib
 import linecache
+import re
 import sys
 import traceback
 import warnings
@@ -39,16 +47,26 @@ import zlib
 from pathlib import Path
 
 import typer
+import typer.main
+from typer.core import TyperArgument, TyperOption
 
+# Plain (click-style) help: no boxes that cut long option names and defaults at 80 columns.
 app = typer.Typer(
     help="Bayesian inverse reinforcement learning with continuous actions.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,
 )
-ngsim_app = typer.Typer(help="NGSIM I-80 data: extract merge scenarios.", no_args_is_help=True)
-highway_app = typer.Typer(help="Highway on-ramp merge (625-state BIRL).", no_args_is_help=True)
-cf_app = typer.Typer(help="Car following on the real I-80 pairs.", no_args_is_help=True)
+ngsim_app = typer.Typer(
+    help="NGSIM I-80 data: extract merge scenarios.", no_args_is_help=True, rich_markup_mode=None
+)
+highway_app = typer.Typer(
+    help="Highway on-ramp merge (625-state BIRL).", no_args_is_help=True, rich_markup_mode=None
+)
+cf_app = typer.Typer(
+    help="Car following on the real I-80 pairs.", no_args_is_help=True, rich_markup_mode=None
+)
 app.add_typer(ngsim_app, name="ngsim")
 app.add_typer(highway_app, name="highway")
 app.add_typer(cf_app, name="carfollowing")
@@ -64,15 +82,105 @@ class InputError(Exception):
 
 _STATE = {"debug": False}
 
+#: Replaced by the registered method names when the help is shown (the registry imports JAX).
+_METHODS_HELP = "{registered methods}"
+
+
+def _registered_methods() -> str:
+    from birl.experiments.methods import UNAVAILABLE, available_methods
+
+    text = ", ".join(available_methods())
+    if UNAVAILABLE:
+        text += f" (not available in this installation: {', '.join(UNAVAILABLE)})"
+    return text
+
+
+class _PlainOption(TyperOption):
+    """An option shown as ``--trials N``, not typer's ``--trials <int range>``."""
+
+    def display_type_rich(self, ctx):
+        if self.is_flag or self.count:
+            return None
+        return self.metavar or self.type.name.upper()
+
+    def get_help_record(self, ctx):
+        if self.help and _METHODS_HELP in self.help:
+            self.help = self.help.replace(_METHODS_HELP, _registered_methods())
+        return super().get_help_record(ctx)
+
+
+class _PlainArgument(TyperArgument):
+    """An argument shown as ``DOMAIN``, not typer's ``{domain}`` and ``domain <str>``."""
+
+    def display_type_rich(self, ctx):
+        return None
+
+    def _usage_display_name(self) -> str:
+        name = self.metavar or self.name.upper()
+        name = name if self.required else f"[{name}]"
+        return name if self.nargs == 1 else f"{name}..."
+
+
+def _plain(command) -> None:
+    """Give the parameters of ``command`` and its subcommands the plain help of the classes
+    above (typer builds them as ``TyperOption``/``TyperArgument``)."""
+    for param in command.params:
+        if type(param) is TyperOption:
+            param.__class__ = _PlainOption
+        elif type(param) is TyperArgument:
+            param.__class__ = _PlainArgument
+    for sub in getattr(command, "commands", {}).values():
+        _plain(sub)
+
+
+def _command():
+    """The click command of :data:`app`, with plain help."""
+    command = typer.main.get_command(app)
+    _plain(command)
+    return command
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from birl import __version__
+
+        print(f"birl {__version__}")
+        raise typer.Exit()
+
 
 @app.callback()
 def _root(
     debug: bool = typer.Option(
         False, "--debug", help="show the traceback of expected errors too (bad input, ...)"
     ),
+    version: bool = typer.Option(
+        False,
+        "--version",
+        is_eager=True,
+        expose_value=False,
+        callback=_print_version,
+        help="print the version and exit",
+    ),
 ):
     """Bayesian inverse reinforcement learning with continuous actions."""
     _STATE["debug"] = debug
+
+
+@contextlib.contextmanager
+def _flags(**flags: str):
+    """Errors of birl's own checks inside name the options as typed: ``_flags(num_samples=
+    "--samples")`` turns "num_samples (10) must be ..." into "--samples (10) must be ..."."""
+    try:
+        yield
+    except (ValueError, TypeError) as err:
+        if not _raised_by_birl(err):
+            raise
+        text = str(err)
+        for name, flag in flags.items():
+            text = re.sub(rf"(?<![\w.-]){re.escape(name)}(?!\w)", flag, text)
+        if text == str(err):
+            raise
+        raise UsageError(text) from err
 
 
 def _check_input_file(path: Path, what: str = "file") -> None:
@@ -114,11 +222,19 @@ def _read_error(path: Path, err: BaseException) -> InputError:
 
 @app.command()
 def demo(
-    out: Path = typer.Option(Path("reports/demo"), help="folder of the HTML report"),
-    seed: int = typer.Option(0, help="root seed of the world, demonstrations and chains"),
-    samples: int = typer.Option(50_000, min=1, help="iterations per chain after warm-up"),
-    warmup: int = typer.Option(2500, min=0, help="warm-up iterations per chain"),
-    thinning: int = typer.Option(25, min=1, help="keep every n-th iteration"),
+    out: Path = typer.Option(
+        Path("reports/demo"), metavar="FOLDER", help="folder of the HTML report"
+    ),
+    seed: int = typer.Option(
+        0, metavar="SEED", help="root seed of the world, demonstrations and chains"
+    ),
+    samples: int = typer.Option(
+        50_000, min=1, metavar="N", help="iterations per chain after warm-up"
+    ),
+    warmup: int = typer.Option(2500, min=0, metavar="N", help="warm-up iterations per chain"),
+    thinning: int = typer.Option(
+        25, min=1, metavar="N", help="keep every n-th iteration (a divisor of --samples)"
+    ),
     highway: bool = typer.Option(True, help="also run the highway pipeline on the shipped file"),
     progress: bool = typer.Option(True, help="show a progress bar while sampling"),
 ):
@@ -126,34 +242,54 @@ def demo(
     from birl.demo import run_demo
 
     _check_output_folder(out)
-    run_demo(
-        out,
-        seed=seed,
-        num_warmup=warmup,
-        num_samples=samples,
-        thinning=thinning,
-        progress=progress,
-        highway=highway,
-    )
+    if samples % thinning:
+        raise UsageError(f"--samples ({samples}) must be a multiple of --thinning ({thinning})")
+    with _flags(num_samples="--samples", num_warmup="--warmup", thinning="--thinning"):
+        run_demo(
+            out,
+            seed=seed,
+            num_warmup=warmup,
+            num_samples=samples,
+            thinning=thinning,
+            progress=progress,
+            highway=highway,
+        )
 
 
 @app.command()
 def experiment(
-    domain: str = typer.Argument(..., help="the domain; only 'objectworld' for now"),
-    settings: str = typer.Option("1-5", help="settings, e.g. '1-5' or '1,3,5'"),
-    trials: int = typer.Option(100, min=1, help="trials per setting"),
-    methods: str = typer.Option(
-        "birl-exact,gpirl,maxent", help="comma-separated methods (see --help of the runner)"
+    domain: str = typer.Argument(
+        ..., metavar="DOMAIN", help="the domain; only 'objectworld' for now"
     ),
-    out: Path = typer.Option(Path("runs/table61"), help="run folder (resumed if it exists)"),
-    scheduler: str = typer.Option(None, help="address of an existing Dask scheduler"),
+    settings: str = typer.Option("1-5", metavar="LIST", help="settings, e.g. '1-5' or '1,3,5'"),
+    trials: int = typer.Option(100, min=1, metavar="N", help="trials per setting"),
+    methods: str = typer.Option(
+        "birl-exact,gpirl,maxent",
+        metavar="LIST",
+        help="comma-separated methods, of: " + _METHODS_HELP,
+    ),
+    out: Path = typer.Option(
+        Path("runs/table61"), metavar="FOLDER", help="run folder (resumed if it exists)"
+    ),
+    scheduler: str = typer.Option(
+        None, metavar="ADDRESS", help="address of an existing Dask scheduler, e.g. tcp://host:8786"
+    ),
     scheduler_timeout: float = typer.Option(
-        5.0, min=0.1, help="seconds to wait for --scheduler to answer before giving up"
+        5.0,
+        min=0.1,
+        metavar="SECONDS",
+        help="seconds to wait for --scheduler to answer before giving up",
     ),
     workers: int = typer.Option(
-        2, min=0, help="LocalCluster worker processes (0: run the trials in this process)"
+        2,
+        min=0,
+        metavar="N",
+        help="Dask LocalCluster worker processes (the experiments extra); 0: run the trials "
+        "in this process",
     ),
-    root_seed: int = typer.Option(0, help="root seed every trial's seed derives from"),
+    root_seed: int = typer.Option(
+        0, metavar="SEED", help="root seed every trial's seed derives from"
+    ),
     progress: bool = typer.Option(True, help="progress bar over trials"),
 ):
     """Run a sweep of settings × methods × trials; each trial is saved as it finishes.
@@ -171,31 +307,39 @@ def experiment(
     except ValueError as err:
         raise UsageError(str(err)) from err
     _check_output_folder(out)
-    code = experiment_command(
-        domain=domain,
-        settings=settings,
-        trials=trials,
-        methods=methods,
-        out=str(out),
-        scheduler=scheduler,
-        workers=workers,
-        root_seed=root_seed,
-        progress=progress,
-        scheduler_timeout=scheduler_timeout,
-    )
+    with _flags(
+        root_seed="--root-seed", scheduler_timeout="--scheduler-timeout", workers="--workers"
+    ):
+        code = experiment_command(
+            domain=domain,
+            settings=settings,
+            trials=trials,
+            methods=methods,
+            out=str(out),
+            scheduler=scheduler,
+            workers=workers,
+            root_seed=root_seed,
+            progress=progress,
+            scheduler_timeout=scheduler_timeout,
+        )
     raise typer.Exit(code=int(code or 0))
 
 
 @app.command()
 def report(
-    run_dir: Path = typer.Argument(..., help="a run folder written by `birl experiment`"),
+    run_dir: Path = typer.Argument(
+        ..., metavar="RUN_DIR", help="a run folder written by `birl experiment`"
+    ),
     with_runs: list[Path] = typer.Option(
         None,
         "--with",
+        metavar="RUN_DIR",
         help="another run folder (same domain and root seed) whose methods join the tables, "
         "e.g. an expensive method run on fewer trials; repeatable",
     ),
-    out: Path = typer.Option(None, help="report folder (default: RUN_DIR/report)"),
+    out: Path = typer.Option(
+        None, metavar="FOLDER", help="report folder (default: RUN_DIR/report)"
+    ),
     figures: bool = typer.Option(True, help="draw the reward maps and trace plots"),
 ):
     """Rebuild the ILE tables, figures, diagnostics and HTML index of a run folder."""
@@ -214,26 +358,41 @@ def report(
 
 @app.command("simulate-i80")
 def simulate_i80(
-    minutes: float = typer.Option(5.0, min=0.1, help="recorded simulated minutes"),
-    seed: int = typer.Option(0, help="SUMO and demand seed"),
-    out: Path = typer.Option(Path("i80_sim.txt.gz"), help="output file (.gz = compressed)"),
-    lanes: str = typer.Option(None, help="comma-separated NGSIM lanes to keep, e.g. '6,7'"),
-    warmup_s: float = typer.Option(300.0, min=0.0, help="simulated warm-up seconds"),
+    minutes: float = typer.Option(
+        5.0, min=0.1, metavar="MINUTES", help="recorded simulated minutes"
+    ),
+    seed: int = typer.Option(0, metavar="SEED", help="SUMO and demand seed"),
+    out: Path = typer.Option(
+        Path("i80_sim.txt.gz"), metavar="FILE", help="output file (.gz = compressed)"
+    ),
+    lanes: str = typer.Option(
+        None, metavar="LIST", help="comma-separated NGSIM lanes to keep, e.g. '6,7'"
+    ),
+    warmup_s: float = typer.Option(
+        300.0, min=0.0, metavar="SECONDS", help="simulated warm-up seconds"
+    ),
 ):
     """Simulate the I-80 Powell Street on-ramp with SUMO; write the 18-column NGSIM format."""
     from birl.domains.i80sim import simulate_i80_command
 
     _check_output_file(out)
-    simulate_i80_command(minutes=minutes, seed=seed, out=str(out), lanes=lanes, warmup_s=warmup_s)
+    with _flags(warmup_s="--warmup-s", minutes="--minutes", lanes="--lanes"):
+        simulate_i80_command(
+            minutes=minutes, seed=seed, out=str(out), lanes=lanes, warmup_s=warmup_s
+        )
 
 
 @ngsim_app.command("extract")
 def ngsim_extract(
-    path: Path = typer.Argument(..., help="NGSIM file (18-column text or 25-column CSV, .gz ok)"),
-    out: Path = typer.Option(Path("abc"), help="output folder"),
-    fmt: str = typer.Option("parquet", "--format", help="parquet or csv"),
+    path: Path = typer.Argument(
+        ..., metavar="FILE", help="NGSIM file (18-column text or 25-column CSV, .gz ok)"
+    ),
+    out: Path = typer.Option(Path("abc"), metavar="FOLDER", help="output folder"),
+    fmt: str = typer.Option("parquet", "--format", metavar="FORMAT", help="parquet or csv"),
     strict: bool = typer.Option(True, help="stop at the first malformed row (else skip, count)"),
-    location: str = typer.Option(None, help="CSV export: keep this location, e.g. 'i-80'"),
+    location: str = typer.Option(
+        None, metavar="NAME", help="CSV export: keep this location, e.g. 'i-80'"
+    ),
 ):
     """Extract A–B–C on-ramp merge scenarios (and the risk-prone verdicts) from NGSIM data."""
     from birl.domains.highway_extract import extract_abc
@@ -257,10 +416,12 @@ def ngsim_extract(
 
 @highway_app.command("fit")
 def highway_fit(
-    path: Path = typer.Option(None, help="NGSIM file (default: the shipped simulated I-80 file)"),
-    out: Path = typer.Option(Path("runs/highway"), help="output folder"),
-    max_scenarios: int = typer.Option(3, min=1, help="risk-prone scenarios to fit"),
-    seed: int = typer.Option(0),
+    path: Path = typer.Option(
+        None, metavar="FILE", help="NGSIM file (default: the shipped simulated I-80 file)"
+    ),
+    out: Path = typer.Option(Path("runs/highway"), metavar="FOLDER", help="output folder"),
+    max_scenarios: int = typer.Option(3, min=1, metavar="N", help="risk-prone scenarios to fit"),
+    seed: int = typer.Option(0, metavar="SEED", help="transition estimate and chain seed"),
 ):
     """Learn A's reward per risk-prone merge scenario; compare with constant speed/IDM/BC."""
     from birl.domains.highway import run_highway_demo
@@ -268,7 +429,8 @@ def highway_fit(
     if path is not None:
         _check_input_file(path)
     _check_output_folder(out)
-    result = run_highway_demo(out, data=path, max_scenarios=max_scenarios, seed=seed)
+    with _flags(max_scenarios="--max-scenarios", data="--path"):
+        result = run_highway_demo(out, data=path, max_scenarios=max_scenarios, seed=seed)
     print(result["summary"])
     for table in result["tables"][:1]:
         print(table.to_string())
@@ -277,15 +439,18 @@ def highway_fit(
 
 @cf_app.command("fit")
 def carfollowing_fit(
-    out: Path = typer.Option(Path("runs/carfollowing"), help="output folder"),
-    seed: int = typer.Option(0, help="train/test split and chain seed"),
-    train_fraction: float = typer.Option(0.7, min=0.05, max=0.95),
+    out: Path = typer.Option(Path("runs/carfollowing"), metavar="FOLDER", help="output folder"),
+    seed: int = typer.Option(0, metavar="SEED", help="train/test split and chain seed"),
+    train_fraction: float = typer.Option(
+        0.7, min=0.05, max=0.95, metavar="FRACTION", help="share of the pairs to train on"
+    ),
 ):
     """Learn the follower's reward on real I-80 pairs; RMSE against IDM/constant speed/BC."""
     from birl.domains.carfollowing import run_carfollowing
 
     _check_output_folder(out)
-    result = run_carfollowing(out, seed=seed, train_fraction=train_fraction)
+    with _flags(train_fraction="--train-fraction"):
+        result = run_carfollowing(out, seed=seed, train_fraction=train_fraction)
     print(result.summary.to_string())
     print(f"figures and tables written to {out}")
 
@@ -297,7 +462,7 @@ def main(argv=None) -> None:
     with warnings.catch_warnings():
         warnings.showwarning = _show_warning(warnings.showwarning)
         try:
-            code = app(args=argv, standalone_mode=False)
+            code = _command().main(args=argv, prog_name="birl", standalone_mode=False)
         except SystemExit:
             raise
         except BaseException as e:  # sorted by _exit_status; a bug is re-raised as it is

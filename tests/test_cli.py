@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from birl.cli import main
@@ -67,3 +69,80 @@ def test_report_joins_runs(tmp_path, capsys):
     assert code == 0 and "report written to" in out
     table = (tmp_path / "rep" / "ile-p1.md").read_text()
     assert table.splitlines()[0] == "| setting | zero | prior |"
+
+
+def test_version(capsys):
+    import birl
+
+    code, out, _ = run(["--version"], capsys)
+    assert code == 0 and out.strip() == f"birl {birl.__version__}"
+
+
+def test_methods_help_lists_the_registered_methods(capsys):
+    from birl.experiments.methods import available_methods
+
+    code, out, _ = run(["experiment", "--help"], capsys)
+    assert code == 0
+    flat = " ".join(out.split()).replace("- ", "-")  # the help wraps lines at hyphens too
+    for name in available_methods():
+        assert name in flat, name
+    assert "{registered methods}" not in out
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        [],
+        ["demo"],
+        ["experiment"],
+        ["report"],
+        ["simulate-i80"],
+        ["ngsim", "extract"],
+        ["highway", "fit"],
+        ["carfollowing", "fit"],
+    ],
+    ids=lambda a: "-".join(a) or "birl",
+)
+def test_help_shows_plain_metavars(argv, capsys):
+    code, out, _ = run([*argv, "--help"], capsys)
+    assert code == 0
+    assert not re.search(r"<[a-z]|\{[a-z]", out), out  # typer's "<int range>", "<bool>", "{domain}"
+    assert "…" not in out, out  # nothing cut to fit a box
+
+
+def test_help_names_arguments_in_capitals(capsys):
+    _, out, _ = run(["experiment", "--help"], capsys)
+    assert "Usage: birl experiment [OPTIONS] DOMAIN" in out
+    assert "--trials N " in out and "--out FOLDER " in out
+
+
+@pytest.mark.parametrize(
+    "argv, flag",
+    [
+        (["demo", "--samples", "100", "--thinning", "30", "--out", "{tmp}/d"], "--samples"),
+        (["experiment", "objectworld", "--methods", "zero", "--workers", "0",
+          "--root-seed", "-1", "--out", "{tmp}/e"], "--root-seed"),
+    ],
+)  # fmt: skip
+def test_errors_name_the_flag_as_typed(argv, flag, tmp_path, capsys):
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    code, _, err = run(argv, capsys)
+    assert code == 2, err
+    (line,) = [line for line in err.splitlines() if line.strip()]
+    assert line.startswith("error: ") and flag in line, line
+    assert "num_samples" not in line and "root_seed" not in line, line
+
+
+def test_sweep_without_dask_names_the_extra(tmp_path, capsys, monkeypatch):
+    import birl
+
+    real = birl.has_module
+    monkeypatch.setattr(birl, "has_module", lambda name: name != "distributed" and real(name))
+    argv = ["experiment", "objectworld", "--methods", "zero", "--trials", "1", "--settings", "1"]
+    code, _, err = run([*argv, "--workers", "1", "--out", str(tmp_path / "a")], capsys)
+    assert code == 2, err
+    (line,) = [line for line in err.splitlines() if line.strip()]
+    assert "pip install 'birl[experiments]'" in line and "--workers 0" in line, line
+    code, out, err = run([*argv, "--workers", "0", "--no-progress", "--out", str(tmp_path / "b")],
+                         capsys)  # fmt: skip
+    assert code == 0, err

@@ -91,6 +91,15 @@ class MonteCarloTransitionModel:
         self._index: dict[float, int] = {}
         self._counts = np.zeros((self.num_states, 0, self.num_states))
 
+    def __array__(self, dtype=None, copy=None):
+        # np.asarray(model): the model was passed where a transition array is expected, as in
+        # Problem.continuous(model, ...); name the mistake instead of a dtype or shape error
+        raise TypeError(
+            "a MonteCarloTransitionModel is not a transition array: pass `model.problem()`, "
+            "not the model, where a Problem is expected (the lifted MDP over its candidates), "
+            "or `model.transition()` for the (S, K, S) array T"
+        )
+
     @property
     def means(self) -> np.ndarray:
         return np.asarray(self._means, dtype=float)

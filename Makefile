@@ -1,10 +1,16 @@
 # Every target sets itself up into .venv (torch is pinned to the CPU wheel 2.13.0).
 PY ?= python3
+# PyTorch's CPU wheels come from its own index: on a machine without a local CPU wheel, run
+#   make setup TORCH_INDEX=https://download.pytorch.org/whl/cpu
+# (plain PyPI gives the default build, with CUDA libraries on Linux). Left empty, pip uses
+# its configured indexes and find-links (here: a local torch-2.13.0+cpu wheel).
+TORCH_INDEX ?=
+TORCH_PIP_INDEX := $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX),)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.birl-installed
 
-.PHONY: setup demo test test-all bench lint clean
+.PHONY: setup demo test test-all bench lint notebooks clean
 
 # docstring examples run by `make test`, but for these slow (> 4 s each) modules
 SLOW_DOCTESTS := --ignore=birl/inference/nuts.py --ignore=birl/inference/trpo.py \
@@ -13,8 +19,8 @@ SLOW_DOCTESTS := --ignore=birl/inference/nuts.py --ignore=birl/inference/trpo.py
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e ".[dev,sumo]"
+	$(BIN)/python -m pip install -q torch==2.13.0 $(TORCH_PIP_INDEX)
+	$(BIN)/python -m pip install -q -e ".[all,dev]"
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -26,6 +32,12 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
 	JAX_PLATFORMS=cpu MPLBACKEND=Agg $(BIN)/python -m pytest -q --doctest-modules birl $(SLOW_DOCTESTS)
 	$(BIN)/python -m pytest -q -m slow
+
+# every notebook through nbconvert; the executed copies go to build/notebooks (the tracked
+# files stay without outputs). QUICK=1: the tiny sizes of the tests (BIRL_NOTEBOOK_QUICK).
+notebooks: $(STAMP)
+	BIRL_NOTEBOOK_QUICK=$(if $(filter 1,$(QUICK)),1,0) $(BIN)/jupyter nbconvert --to notebook --execute \
+		--output-dir build/notebooks notebooks/*.ipynb
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/policywalk.py
@@ -40,4 +52,4 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check birl tests benchmarks
 
 clean:
-	rm -rf $(VENV) reports/demo .pytest_cache
+	rm -rf $(VENV) reports/demo build/notebooks .pytest_cache

@@ -119,8 +119,10 @@ def test_convergence_diagnostics_match_arviz():
     np.testing.assert_allclose(ess_bulk(x), az.ess(ds, method="bulk")["x"].values, rtol=0.03)
     s = summarise_convergence(x, rhat_max=1.05, ess_min=100)
     assert not s.converged and s.rhat_max > 2 and "NOT CONVERGED" in s.message()
-    const = np.zeros((4, 100, 1))
-    assert not summarise_convergence(const).converged  # a chain that never moved
+    point = np.zeros((4, 100, 1))  # every chain at one value: a point mass, known exactly
+    assert rank_normalised_rhat(point)[0] == 1.0 and ess_bulk(point)[0] == 400
+    stuck = np.broadcast_to(np.arange(4.0)[:, None, None], (4, 100, 1))  # each its own value
+    assert np.isinf(rank_normalised_rhat(stuck)[0]) and not summarise_convergence(stuck).converged
     with pytest.raises(ValueError, match="at least 2 chains"):
         rank_normalised_rhat(np.zeros((1, 100)))
 

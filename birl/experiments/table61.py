@@ -164,7 +164,12 @@ def converged_shares(results: pd.DataFrame) -> pd.Series:
         return pd.Series(dtype=float)
     limit = birl["method"].map(rhat_threshold)
     ok = (birl["mcmc_rhat_max"] <= limit) & (birl["mcmc_ess_bulk_min"] >= ESS_MIN)
-    return ok.groupby([birl["method"], birl["setting"]], sort=False).mean()
+    if "diag_converged" in birl.columns:
+        # A converging run's own verdict (:mod:`birl.inference.convergence`, which also
+        # counts a coordinate every chain holds at one value as known exactly).
+        own = birl["diag_converged"]
+        ok = ok.where(own.isna(), own.astype(bool))
+    return ok.astype(float).groupby([birl["method"], birl["setting"]], sort=False).mean()
 
 
 def convergence_warning(results: pd.DataFrame, minimum: float = 0.95) -> str | None:

@@ -12,9 +12,12 @@ localization: an improved R-hat". For draws ``x`` of shape ``(chain, draw, ...)`
 * bulk ESS is the effective sample size (Geyer's initial monotone sequence, as
   :func:`numpyro.diagnostics.effective_sample_size`) of ``z`` over the split chains.
 
-A coordinate whose draws are all equal (a chain that never moved it) gets ``R-hat = nan`` and
-``ESS = nan``, which :func:`is_converged` counts as not converged. Pure NumPy/SciPy: the same
-numbers under ArviZ 0.2x and 1.x (the tests compare them with ArviZ's).
+A coordinate that every chain holds at one and the same value throughout (a posterior that is
+a point mass on the lattice, e.g. a reward pinned at the box's end by the demonstrations; the
+chains start from over-dispersed points, so they all moved there) gets ``R-hat = 1`` and
+``ESS`` = the number of draws: its mean is known exactly. ArviZ returns ``nan`` there. Chains
+each stuck at a *different* value have no within-chain variance and ``R-hat = inf``. Pure
+NumPy/SciPy; otherwise the same numbers as ArviZ 0.2x and 1.x (the tests compare them).
 """
 
 from __future__ import annotations
@@ -84,15 +87,18 @@ def rank_normalised_rhat(x) -> np.ndarray:
     bulk = _split_rhat(_normal_scores(split))
     folded = _split_rhat(_normal_scores(np.abs(split - np.median(split, axis=(0, 1)))))
     out = np.maximum(bulk, folded)
-    return np.where(_constant(x), np.nan, out)
+    out = np.where(np.isnan(out) & ~_constant(x), np.inf, out)  # stuck at different values
+    return np.where(_constant(x), 1.0, out)
 
 
 def ess_bulk(x) -> np.ndarray:
     """Bulk effective sample size of ``x`` (chain, draw, ...) → shape ``x.shape[2:]``."""
     x = _as_draws(x)
     z = _normal_scores(_split(x))
-    out = np.asarray(effective_sample_size(z), dtype=np.float64)
-    return np.where(_constant(x), np.nan, out)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.asarray(effective_sample_size(z), dtype=np.float64)
+    out = np.where(np.isnan(out) & ~_constant(x), 0.0, out)
+    return np.where(_constant(x), float(x.shape[0] * x.shape[1]), out)
 
 
 class ConvergenceSummary(NamedTuple):

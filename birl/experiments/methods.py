@@ -17,6 +17,9 @@ a Bayesian method. :data:`METHODS` registers them by name:
                   :func:`birl.models.birl_model` accepts it (``"gp" in birl.models.PRIORS``)
 ``birl-trpo``     PolicyWalk + ``TRPOSolver`` — registered only if ``birl.inference.trpo``
                   imports (it needs torch)
+``birl-nuts``     NUTS (:func:`birl.inference.run_nuts`, the implicit derivative of ``Q*``),
+                  uniform prior on ``[-1, 1]^S``, α as ``birl-exact``, 4 chains (see
+                  :class:`NUTSConfig`)
 ``gpirl``         :func:`birl.inference.lbfgs.fit_gpirl` on the 8-direction discretisation
                   of the angle (:func:`birl.models.gpirl.discretise_angle_problem`)
 ``maxent``        :func:`birl.inference.lbfgs.fit_maxent`, same discretisation
@@ -70,6 +73,7 @@ __all__ = [
     "GPIRLMethodConfig",
     "MaxEntMethodConfig",
     "METHODS",
+    "NUTSConfig",
     "Method",
     "ReferenceConfig",
     "TrialResult",
@@ -193,6 +197,46 @@ class BIRLConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class NUTSConfig:
+    """NUTS settings of ``birl-nuts`` (:func:`birl.inference.run_nuts`).
+
+    Chosen on training seeds of thesis settings 1, 4 and 5 (not the table's trial seeds), see
+    :func:`_nuts`.
+    """
+
+    prior: str = "uniform"
+    """Reward prior of :func:`birl.models.birl_model`."""
+    r_max: float = 1.0
+    """Half-width of the uniform prior's box ``[-r_max, r_max]^S``."""
+    alpha: Any = None
+    """Expert rationality ``α`` (a float or a hyperprior); ``None``: that of ``birl-exact``."""
+    num_chains: int = 4
+    """Chains, from over-dispersed starts, run one after the other."""
+    num_warmup: int = 500
+    """Adaptation iterations per chain (discarded)."""
+    num_samples: int = 1000
+    """Recorded iterations per chain."""
+    target_accept_prob: float = 0.8
+    """Dual-averaging target of the step size."""
+    max_tree_depth: int = 10
+    """Largest NUTS tree (``2^depth − 1`` leapfrog steps)."""
+
+    def __post_init__(self):
+        for name in ("num_chains", "num_samples", "max_tree_depth"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"NUTSConfig.{name} must be an integer >= 1; got {v!r}")
+        if isinstance(self.num_warmup, bool) or not isinstance(self.num_warmup, int):
+            raise ValueError(f"NUTSConfig.num_warmup must be an integer; got {self.num_warmup!r}")
+        if self.num_warmup < 0:
+            raise ValueError(f"NUTSConfig.num_warmup must be >= 0; got {self.num_warmup}")
+        if not 0.0 < self.target_accept_prob < 1.0:
+            raise ValueError(
+                f"NUTSConfig.target_accept_prob must lie in (0, 1); got {self.target_accept_prob}"
+            )
+
+
+@dataclass(frozen=True, kw_only=True)
 class GPIRLMethodConfig:
     """GPIRL on the discretised angle (the reference's defaults)."""
 
@@ -297,6 +341,76 @@ def _birl(world, demos: Demonstrations, rng_key, config: BIRLConfig) -> TrialRes
             / float(np.sum(run.num_iterations)),
             **extra,
         },
+    )
+
+
+def _nuts(world, demos: Demonstrations, rng_key, config: NUTSConfig) -> TrialResult:
+    """``birl-nuts``: NUTS on the BIRL posterior through the implicit derivative of ``Q*``.
+
+    4 chains × (500 warm-up + 1,000 draws) from over-dispersed starts (uniform on
+    ``[−2, 2]`` in the unconstrained space), the step size and a diagonal mass matrix adapted
+    in warm-up. The features are dropped from the lifted MDP, so the trials of a setting share
+    one compiled chain (its compilation is in the first trial's ``wall_time``).
+
+    Measured on training seeds (not the table's trial seeds), ``α = 5``, on the shared 2-core
+    machine under a load of 6–8 processes (times are several-fold those of an idle core):
+
+    ========  ====  ===========  ============  ===========  ============  ===========
+    setting   seed  worst R-hat  min bulk ESS  leapfrog/it  sampling (s)  compile (s)
+    ========  ====  ===========  ============  ===========  ============  ===========
+    1 (16)    1000  1.0028       2,777         14.3         25            66
+    1 (16)    1001  1.0034       1,465         21.8         16            49
+    4 (64)    1000  1.0043       1,710         32.6         228           45
+    5 (100)   1000  1.0036       2,438         63.0         490           73
+    ========  ====  ===========  ============  ===========  ============  ===========
+
+    no divergences; acceptance 0.84–0.89. With 4,000 draws the worst of 16–100 split R-hats
+    sits at 1.003–1.004, well inside the 1.01 target; settings 2–3 and more seeds are still
+    to be measured.
+    """
+    from birl.inference.nuts import run_nuts
+    from birl.reports.diagnostics import run_diagnostics
+
+    start = time.perf_counter()
+    alpha = METHODS["birl-exact"].config.alpha if config.alpha is None else config.alpha
+    problem = world.problem.replace(features=None, info={})
+    run = run_nuts(
+        problem,
+        demos,
+        rng_key=rng_key,
+        num_warmup=config.num_warmup,
+        num_samples=config.num_samples,
+        num_chains=config.num_chains,
+        prior=config.prior,
+        r_max=config.r_max,
+        alpha=alpha,
+        target_accept_prob=config.target_accept_prob,
+        max_tree_depth=config.max_tree_depth,
+    )
+    draws = np.asarray(run.reward, dtype=np.float64)
+    diag = run_diagnostics({"reward": draws})
+    stats = run.sample_stats
+    diagnostics = {
+        "rhat_max": diag["rhat_max"],
+        "ess_bulk_min": diag["ess_bulk_min"],
+        "ess_tail_min": diag["ess_tail_min"],
+        "divergences": int(np.sum(stats["diverging"])),
+        "mean_num_steps": float(np.mean(stats["num_steps"])),
+        "acceptance_rate": float(np.mean(stats["accept_prob"])),
+        "step_size_mean": float(np.mean(run.step_size)),
+        "sampling_time": run.sampling_time,
+        "compile_time": run.compile_time,
+        "ess_per_second": diag["ess_bulk_min"] / run.sampling_time,
+    }
+    if "alpha" in run.samples:
+        diagnostics["alpha_mean"] = float(np.mean(run.samples["alpha"]))
+    return TrialResult(
+        method="birl-nuts",
+        reward=draws.reshape(-1, draws.shape[-1]).mean(axis=0),
+        wall_time=time.perf_counter() - start,
+        posterior=draws,
+        sample_stats={k: np.asarray(v) for k, v in stats.items()},
+        diagnostics=diagnostics,
     )
 
 
@@ -473,6 +587,13 @@ def _registry():
         )
     else:
         unavailable["birl-trpo"] = why
+    methods["birl-nuts"] = Method(
+        "birl-nuts",
+        _nuts,
+        NUTSConfig(),
+        "birl",
+        "NUTS, implicit derivative of Q*, uniform prior on [-1, 1], 4 chains",
+    )
     methods["gpirl"] = Method(
         "gpirl", _gpirl, GPIRLMethodConfig(), "baseline", "GPIRL (Levine et al. 2011), 8 directions"
     )

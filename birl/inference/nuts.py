@@ -264,8 +264,9 @@ def differentiable_q(problem: Problem, reward, *, solver: str = "iterative", tol
     >>> r = jax.numpy.array([0.0, 1.0])
     >>> bool(np.allclose(differentiable_q(p, r), optimal_q(p, r), atol=1e-5))
     True
-    >>> jax.grad(lambda r: differentiable_q(p, r)[0, 0])(r)  # Q*(0, 0) = R0 + γ V*(0)
-    Array([1. , 0.5], dtype=float32)
+    >>> # Q*(0, 0) = R0 + γ V*(0), V*(0) = R0 + γ V*(1), V*(1) = R1 / (1 − γ)
+    >>> np.round(np.asarray(jax.grad(lambda r: differentiable_q(p, r)[0, 0])(r)), 4)
+    array([1.5, 0.5], dtype=float32)
     """
     if not isinstance(problem, Problem):
         raise TypeError(f"differentiable_q needs a birl Problem; got {type(problem).__name__}")

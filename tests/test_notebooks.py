@@ -2,20 +2,26 @@
 
 The fast tests read every notebook and check that it is stored clean (no outputs, no execution
 counts) and that its first code cell is the parameter cell reading ``BIRL_NOTEBOOK_QUICK``.
-The slow test executes each notebook with ``nbclient`` at its tiny sizes
-(``BIRL_NOTEBOOK_QUICK=1``), failing on the first cell that raises.
+The slow test executes each notebook as a user or CI does, with ``jupyter nbconvert
+--to notebook --execute --output-dir DIR`` at its tiny sizes (``BIRL_NOTEBOOK_QUICK=1``):
+nbconvert fails on the first cell that raises; the executed copy goes to a temporary folder,
+the tracked notebook is left unchanged (checked byte for byte and with ``git diff``), and no
+cell prints a warning of tqdm's (``TqdmWarning: IProgress not found``: the dev extra
+installs ``ipywidgets``).
 
 The kernel is the interpreter running the tests: the test writes a kernel spec named
-``python3`` whose ``argv`` starts with ``sys.executable`` into a temporary directory and puts
-that directory first on ``JUPYTER_PATH``, which Jupyter searches before the user's and the
-system's kernel directories. So ``.venv/bin/python -m pytest tests/test_notebooks.py -m slow``
-runs the notebooks with the virtualenv's ``birl`` and ``ipykernel``, whatever other ``python3``
-kernels are installed; the last cell appended to each run checks it.
+``birl-tests`` whose ``argv`` starts with ``sys.executable`` into a temporary directory, puts
+that directory first on ``JUPYTER_PATH`` and asks nbconvert for that kernel
+(``--ExecutePreprocessor.kernel_name``), so ``.venv/bin/python -m pytest
+tests/test_notebooks.py -m slow`` runs the notebooks with the virtualenv's ``birl`` and
+``ipykernel``, whatever other kernels are installed.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,6 +35,7 @@ NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
 EXPECTED = ("01_quickstart.ipynb", "02_objectworld.ipynb", "03_highway.ipynb")
 CELL_TIMEOUT_S = 300
 QUICK_VARIABLE = "BIRL_NOTEBOOK_QUICK"
+KERNEL = "birl-tests"
 
 
 def _read(path: Path):
@@ -64,8 +71,8 @@ def test_notebook_starts_with_its_parameter_cell(path):
 
 
 def _venv_kernel(root: Path) -> Path:
-    """A ``python3`` kernel spec running this interpreter, under ``root`` (a JUPYTER_PATH)."""
-    spec = root / "kernels" / "python3"
+    """A ``birl-tests`` kernel spec running this interpreter, under ``root`` (a JUPYTER_PATH)."""
+    spec = root / "kernels" / KERNEL
     spec.mkdir(parents=True)
     argv = [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"]
     kernel = {"argv": argv, "display_name": "birl tests", "language": "python"}
@@ -73,30 +80,47 @@ def _venv_kernel(root: Path) -> Path:
     return root
 
 
+def _tracked_unchanged(path: Path) -> bool:
+    """``git diff --quiet`` on ``path`` (True where git or the repository is missing)."""
+    try:
+        done = subprocess.run(
+            ["git", "diff", "--quiet", "--", str(path)], cwd=NOTEBOOK_DIR, timeout=60
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return True
+    return done.returncode != 1
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs_quickly_top_to_bottom(path, tmp_path, monkeypatch):
-    nbclient = pytest.importorskip("nbclient")
+def test_notebook_runs_quickly_top_to_bottom(path, tmp_path):
+    pytest.importorskip("nbconvert")
     pytest.importorskip("ipykernel")
-    monkeypatch.setenv("JUPYTER_PATH", str(_venv_kernel(tmp_path / "jupyter")))
-    monkeypatch.setenv(QUICK_VARIABLE, "1")
-    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
-    nb = _read(path)
-    nb.cells.append(nbformat.v4.new_code_cell("import sys\nprint(sys.executable)"))
-    workdir = tmp_path / "run"
-    workdir.mkdir()
-    client = nbclient.NotebookClient(
-        nb,
-        kernel_name="python3",
-        timeout=CELL_TIMEOUT_S,
-        startup_timeout=120,
-        resources={"metadata": {"path": str(workdir)}},
+    before = path.read_bytes()
+    env = dict(
+        os.environ,
+        JUPYTER_PATH=str(_venv_kernel(tmp_path / "jupyter")),
+        JAX_PLATFORMS="cpu",
+        **{QUICK_VARIABLE: "1"},
     )
+    out = tmp_path / "executed"
+    argv = [
+        sys.executable, "-m", "jupyter", "nbconvert", "--to", "notebook", "--execute",
+        f"--ExecutePreprocessor.kernel_name={KERNEL}",
+        f"--ExecutePreprocessor.timeout={CELL_TIMEOUT_S}",
+        "--ExecutePreprocessor.startup_timeout=120",
+        "--output-dir", str(out), str(path),
+    ]  # fmt: skip
     start = time.perf_counter()
-    client.execute()  # raises CellExecutionError, with the cell and traceback, on an error
+    done = subprocess.run(argv, capture_output=True, text=True, cwd=tmp_path, env=env)
     wall = time.perf_counter() - start
-    errors = [o for c in _code_cells(nb) for o in c.outputs if o.output_type == "error"]
-    assert not errors
-    printed = "".join(o.get("text", "") for o in nb.cells[-1].outputs).strip()
-    assert Path(printed) == Path(sys.executable), f"kernel ran {printed}, not {sys.executable}"
+    assert done.returncode == 0, done.stderr[-4000:]  # the failing cell and its traceback
+    assert path.read_bytes() == before, f"nbconvert modified {path}"
+    assert _tracked_unchanged(path), f"git diff: {path} changed"
+    nb = _read(out / path.name)
+    outputs = [o for c in _code_cells(nb) for o in c.outputs]
+    assert not [o for o in outputs if o.output_type == "error"]
+    text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
+    for warning in ("TqdmWarning", "IProgress not found"):
+        assert warning not in text, f"{path.name} prints {warning!r}"
     print(f"{path.name}: {wall:.1f} s")

@@ -488,9 +488,14 @@ class PolicyWalk(MCMCKernel):
     def _problem(model_args, model_kwargs) -> Problem:
         problem = model_args[0] if model_args else model_kwargs.get("problem")
         if not isinstance(problem, Problem):
+            hint = (
+                "; pass `model.problem()`, not the model"
+                if type(problem).__name__ == "MonteCarloTransitionModel"
+                else ""
+            )
             raise TypeError(
                 "PolicyWalk expects the model's first argument to be a birl Problem; got "
-                f"{type(problem).__name__}"
+                f"{type(problem).__name__}{hint}"
             )
         return problem
 

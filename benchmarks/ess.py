@@ -4,8 +4,8 @@ For each problem, two chains of the compiled PolicyWalk + ExactSolver (run one a
 other through :func:`birl.experiments.checkpoint.run_policywalk`), compile excluded (a short
 call with the same block size compiles first): the fixed lattice step the package used
 before adaptation, and the step adapted during warm-up (target acceptance 0.3, with the shift
-move). Prints proposals/s, the minimum bulk ESS over states and min-ESS per second of one
-core, and the ratio tuned / fixed measured in the same process.
+move and the redraw move). Prints proposals/s, the minimum bulk ESS over states and min-ESS
+per second of one core, and the ratio tuned / fixed measured in the same process.
 
     python benchmarks/ess.py [--samples 100000]
 """
@@ -35,6 +35,9 @@ def measure(problem, demos, *, step, adapt, warmup, samples, thinning, r_max, al
         thinning=thinning,
         step_size=step,
         adapt_step_size=adapt,
+        # "fixed" is the kernel before adaptation: ±δ moves only, no redraw, no shift.
+        redraw_prob=0.5 if adapt else 0.0,
+        shift_move=adapt,
         checkpoint_every=BLOCK,
         prior="uniform",
         r_max=r_max,

@@ -354,6 +354,8 @@ def run_policywalk(
     step_size: float = 0.1,
     adapt_step_size=True,
     target_accept_prob: float = 0.3,
+    redraw_prob: float = 0.5,
+    shift_move: bool = True,
     solver=None,
     checkpoint=None,
     checkpoint_every: int | None = None,
@@ -381,9 +383,9 @@ def run_policywalk(
         Every ``thinning``-th iteration is recorded: ``num_samples / thinning`` draws.
     step_size : float
         Lattice step ``δ`` of the kernel (its initial value when adapted).
-    adapt_step_size, target_accept_prob
+    adapt_step_size, target_accept_prob, redraw_prob, shift_move
         As :class:`birl.inference.PolicyWalk`: ``δ`` adapts during warm-up (default) and is
-        then frozen.
+        then frozen; half of the coordinate moves redraw from the box; a shift move follows.
     solver : optional
         The policy solver (default :class:`birl.inference.ExactSolver`).
     checkpoint : str or PathLike, optional
@@ -441,6 +443,8 @@ def run_policywalk(
         "step_size": float(step_size),
         "adapt_step_size": adapt_step_size,
         "target_accept_prob": float(target_accept_prob),
+        "redraw_prob": float(redraw_prob),
+        "shift_move": bool(shift_move),
     }
     comp = _compiled(model, problem, solver, options, leaves, model_kwargs, block)
     leaves = tuple(jnp.asarray(x) for x in leaves)

@@ -86,6 +86,8 @@ def run_until_converged(
     step_size: float = 0.1,
     adapt_step_size=True,
     target_accept_prob: float = 0.3,
+    redraw_prob: float = 0.5,
+    shift_move: bool = True,
     solver=None,
     warn: bool = True,
     callback: Callable[[int, ConvergenceSummary], None] | None = None,
@@ -160,6 +162,8 @@ def run_until_converged(
         "step_size": float(step_size),
         "adapt_step_size": adapt_step_size,
         "target_accept_prob": float(target_accept_prob),
+        "redraw_prob": float(redraw_prob),
+        "shift_move": bool(shift_move),
     }
     comp = _compiled(model, problem, solver, options, leaves, model_kwargs, block)
     leaves = tuple(jnp.asarray(x) for x in leaves)

@@ -10,7 +10,7 @@ a Bayesian method. :data:`METHODS` registers them by name:
 ``birl-exact``    PolicyWalk + :class:`~birl.inference.ExactSolver`, uniform prior on
                   ``[-1, 1]^S``, lattice step 0.1 (the thesis worlds' rewards are ±1 and 0)
 ``birl-converged`` the same kernel with the step adapted during warm-up (target acceptance
-                  0.3) and 4 over-dispersed chains extended until every state's R-hat ≤ 1.05
+                  0.3), the redraw and shift moves, and 4 over-dispersed chains extended until every state's R-hat ≤ 1.05
                   and bulk ESS ≥ 400 (:mod:`birl.experiments.converge`); its diagnostics
                   record ``converged``, ``rhat_max``, ``ess_bulk_min``
 ``birl-gp``       the same with ``prior="gp"`` — registered only if
@@ -164,6 +164,10 @@ class BIRLConfig:
     adapt_step_size: Any = False
     """Adapt the lattice step during warm-up (:class:`birl.inference.PolicyWalk`). ``False``
     for the methods of the committed Table 6.1, which used the fixed step."""
+    redraw_prob: float = 0.0
+    """Share of coordinate moves that redraw from the box (0: the committed table's kernel)."""
+    shift_move: bool = False
+    """Follow each coordinate move by the shift move ``R ± δ·1``."""
     converge: bool = False
     """Run :func:`birl.experiments.converge.run_until_converged` (``num_chains`` chains,
     first round ``num_samples``, doubling to ``max_samples``) instead of fixed lengths."""
@@ -296,6 +300,8 @@ def _birl(world, demos: Demonstrations, rng_key, config: BIRLConfig) -> TrialRes
         thinning=config.thinning,
         step_size=config.step_size,
         adapt_step_size=config.adapt_step_size,
+        redraw_prob=config.redraw_prob,
+        shift_move=config.shift_move,
         solver=solver,
         prior=config.prior,
         r_max=config.r_max,
@@ -551,6 +557,8 @@ def _registry():
             _birl,
             BIRLConfig(
                 adapt_step_size=True,
+                redraw_prob=0.5,
+                shift_move=True,
                 converge=True,
                 num_chains=4,
                 num_warmup=5000,

@@ -350,6 +350,9 @@ class PolicyWalk(MCMCKernel):
         two proposals is still symmetric; it moves a state the data leave flat across the
         whole box in one step, where ±δ needs ~(span/δ)² moves. On thesis setting 3 it
         doubled the minimum bulk ESS per second. Only the ±δ moves drive the adaptation.
+    shift_move : bool
+        Follow every coordinate move by the shift move ``R ± δ·1`` (default ``True``; only
+        with a solver that has ``shift``, a factorised prior and a global step).
     max_step_size : float, optional
         The largest adapted step (default: a quarter of the box's span, so that
         ``[-r_max, r_max]`` keeps at least 9 lattice points per state; unbounded for a prior
@@ -422,6 +425,7 @@ class PolicyWalk(MCMCKernel):
         alpha_step_size: float = 0.3,
         max_step_size: float | None = None,
         redraw_prob: float = 0.5,
+        shift_move: bool = True,
     ):
         if not callable(model):
             raise TypeError(f"model must be a NumPyro model function; got {model!r}")
@@ -452,6 +456,7 @@ class PolicyWalk(MCMCKernel):
         if not (isinstance(redraw_prob, int | float) and 0.0 <= redraw_prob < 1.0):
             raise ValueError(f"redraw_prob must lie in [0, 1); got {redraw_prob!r}")
         self.redraw_prob = float(redraw_prob)
+        self.shift_move = bool(shift_move)
         self.max_step_size = (
             None if max_step_size is None else _positive_float("max_step_size", max_step_size)
         )
@@ -635,6 +640,7 @@ class PolicyWalk(MCMCKernel):
             per_state=self.per_state,
             target_accept_prob=self.target_accept_prob,
             redraw_prob=self.redraw_prob,
+            shift_move=self.shift_move,
         )
         if jnp.ndim(state.i) > 0:  # chain_method="vectorized": a leading chain axis
             return jax.vmap(step)(state)
@@ -672,6 +678,7 @@ def policywalk_kernel(
     per_state: bool = False,
     target_accept_prob: float = 0.3,
     redraw_prob: float = 0.0,
+    shift_move: bool = True,
 ) -> tuple[PolicyWalkState, PolicyWalkInfo]:
     """One PolicyWalk iteration, ``(rng_key, state) -> (state, info)``, pure and jit-able.
 
@@ -758,7 +765,7 @@ def policywalk_kernel(
     # the single-coordinate walk crawls along that direction; this symmetric move (all
     # states ±δ, on the lattice after warm-up) crosses it in O(box/δ) steps. A separate MH
     # kernel composed with the coordinate move: the target is unchanged.
-    shift = getattr(solver, "shift", None)
+    shift = getattr(solver, "shift", None) if shift_move else None
     if shift is not None and gaussian is None and not per_state:
         k_shift, k_shift_acc = jax.random.split(k_alpha)
         k_alpha = jax.random.fold_in(k_alpha, 1)

@@ -46,6 +46,8 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/highway_loader.py
 	$(BIN)/python benchmarks/highway.py
 	$(BIN)/python benchmarks/sweep.py
+	$(BIN)/python benchmarks/ess.py
+	$(BIN)/python benchmarks/ess_nuts.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

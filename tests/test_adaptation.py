@@ -122,7 +122,7 @@ def test_convergence_diagnostics_match_arviz():
     point = np.zeros((4, 100, 1))  # every chain at one value: a point mass, known exactly
     assert rank_normalised_rhat(point)[0] == 1.0 and ess_bulk(point)[0] == 400
     stuck = np.broadcast_to(np.arange(4.0)[:, None, None], (4, 100, 1))  # each its own value
-    assert np.isinf(rank_normalised_rhat(stuck)[0]) and not summarise_convergence(stuck).converged
+    assert rank_normalised_rhat(stuck)[0] > 1e6 and not summarise_convergence(stuck).converged
     with pytest.raises(ValueError, match="at least 2 chains"):
         rank_normalised_rhat(np.zeros((1, 100)))
 

@@ -16,8 +16,9 @@ A coordinate that every chain holds at one and the same value throughout (a post
 a point mass on the lattice, e.g. a reward pinned at the box's end by the demonstrations; the
 chains start from over-dispersed points, so they all moved there) gets ``R-hat = 1`` and
 ``ESS`` = the number of draws: its mean is known exactly. ArviZ returns ``nan`` there. Chains
-each stuck at a *different* value have no within-chain variance and ``R-hat = inf``. Pure
-NumPy/SciPy; otherwise the same numbers as ArviZ 0.2x and 1.x (the tests compare them).
+each stuck at a *different* value have no within-chain variance: R-hat is infinite (or of the
+order of 1e16 after rounding). Pure NumPy/SciPy; otherwise the same numbers as ArviZ 0.2x
+and 1.x (the tests compare them).
 """
 
 from __future__ import annotations

@@ -10,9 +10,10 @@ a Bayesian method. :data:`METHODS` registers them by name:
 ``birl-exact``    PolicyWalk + :class:`~birl.inference.ExactSolver`, uniform prior on
                   ``[-1, 1]^S``, lattice step 0.1 (the thesis worlds' rewards are ±1 and 0)
 ``birl-converged`` the same kernel with the step adapted during warm-up (target acceptance
-                  0.3), the redraw and shift moves, and 4 over-dispersed chains extended until every state's R-hat ≤ 1.05
-                  and bulk ESS ≥ 400 (:mod:`birl.experiments.converge`); its diagnostics
-                  record ``converged``, ``rhat_max``, ``ess_bulk_min``
+                  0.3), the redraw and shift moves, and 4 over-dispersed chains extended
+                  until every state's R-hat ≤ 1.05 and bulk ESS ≥ 400
+                  (:mod:`birl.experiments.converge`); its diagnostics record
+                  ``converged``, ``rhat_max``, ``ess_bulk_min``
 ``birl-gp``       the same with ``prior="gp"`` — registered only if
                   :func:`birl.models.birl_model` accepts it (``"gp" in birl.models.PRIORS``)
 ``birl-trpo``     PolicyWalk + ``TRPOSolver`` — registered only if ``birl.inference.trpo``

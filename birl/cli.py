@@ -341,6 +341,13 @@ def report(
         None, metavar="FOLDER", help="report folder (default: RUN_DIR/report)"
     ),
     figures: bool = typer.Option(True, help="draw the reward maps and trace plots"),
+    reference: Path = typer.Option(
+        None,
+        "--reference",
+        metavar="TRIALS_CSV",
+        help="a report's trials.csv (same root seed) whose GPIRL rows join the tables for "
+        "the trials this run has, for a paired comparison",
+    ),
 ):
     """Rebuild the ILE tables, figures, diagnostics and HTML index of a run folder."""
     from birl.experiments import build_report
@@ -352,7 +359,15 @@ def report(
             raise UsageError(f"run folder {folder} is a file; expected a folder")
     if out is not None:
         _check_output_folder(out)
-    index = build_report(run_dir, out, extra_runs=tuple(with_runs or ()), figures=figures)
+    if reference is not None and not reference.is_file():
+        raise UsageError(f"--reference {reference} is not a file; expected a trials.csv")
+    index = build_report(
+        run_dir,
+        out,
+        extra_runs=tuple(with_runs or ()),
+        figures=figures,
+        reference_trials=reference,
+    )
     print(f"report written to {index}")
 
 

@@ -335,6 +335,39 @@ def _write_text(path: Path, text: str) -> None:
     atomic_write(path, write)
 
 
+def _with_reference(results, methods, config, path, wanted):
+    """``results`` with the rows of ``wanted`` methods from a report's ``trials.csv``."""
+    path = Path(path)
+    try:
+        ref = pd.read_csv(path)
+    except (OSError, ValueError) as err:
+        raise CorruptFileError(path, f"cannot read the reference trials ({err})") from err
+    need = {"setting", "trial", "method", "root_seed", "world_seed"}
+    if not need <= set(ref.columns):
+        raise CorruptFileError(
+            path, f"not a report's trials.csv: missing columns {sorted(need - set(ref.columns))}"
+        )
+    seeds = set(ref["root_seed"].unique())
+    if seeds != {config["root_seed"]}:
+        raise ValueError(
+            f"{str(path)!r} has root seed(s) {sorted(seeds)} but the run has "
+            f"{config['root_seed']}; only the same worlds can be compared"
+        )
+    keys = set(zip(results["setting"], results["trial"], strict=True))
+    pick = ref[ref["method"].isin(wanted)]
+    pick = pick[[k in keys for k in zip(pick["setting"], pick["trial"], strict=True)]]
+    pick = pick[~pick["method"].isin(set(results["method"]))]
+    if pick.empty:
+        return results, methods
+    ours = results.drop_duplicates(["setting", "trial"]).set_index(["setting", "trial"])
+    theirs = pick.drop_duplicates(["setting", "trial"]).set_index(["setting", "trial"])
+    same = ours["world_seed"].reindex(theirs.index) == theirs["world_seed"]
+    if not same.all():
+        raise ValueError(f"{str(path)!r} holds other worlds than the run (world seeds differ)")
+    merged = pd.concat([results, pick.assign(run=-1)], ignore_index=True)
+    return merged, [*methods, *[m for m in wanted if m in set(pick["method"])]]
+
+
 def _load_runs(run_dirs):
     """The folders, the main manifest's config, and their records with a ``run`` column."""
     folders = [RunFolder(d) for d in run_dirs]
@@ -384,6 +417,8 @@ def build_report(
     extra_runs=(),
     figures: bool = True,
     confidence: float = 0.95,
+    reference_trials=None,
+    reference_methods=("gpirl",),
 ):
     """Tables, figures, diagnostics and an HTML index of a run folder (module docstring).
 
@@ -403,6 +438,13 @@ def build_report(
         Draw the reward maps and trace plots (the slow part).
     confidence : float
         Confidence of the intervals over trials.
+    reference_trials : str or PathLike, optional
+        A ``trials.csv`` of an earlier report (e.g. the committed ``reports/table61``) whose
+        rows of ``reference_methods`` join the tables for the (setting, trial) pairs this
+        run has — the same worlds when its ``root_seed`` and ``domain`` match (checked), so
+        that a method run later is compared, trial by trial, with the baseline.
+    reference_methods : sequence of str
+        The methods taken from ``reference_trials`` (default GPIRL).
 
     Returns
     -------
@@ -420,6 +462,10 @@ def build_report(
     )
 
     folders, config, results, settings, methods = _load_runs([run_dir, *extra_runs])
+    if reference_trials is not None:
+        results, methods = _with_reference(
+            results, methods, config, reference_trials, reference_methods
+        )
     folder = folders[0]
     out = Path(out_dir) if out_dir is not None else folder.root / "report"
     out.mkdir(parents=True, exist_ok=True)

@@ -229,3 +229,41 @@ def test_paired_comparison_against_gpirl():
     assert row["pairs"] == 12 and row["wins"] == 1.0
     assert row["median difference"] == pytest.approx(-1.55)
     assert row["wilcoxon p"] == pytest.approx(2 * 0.5**12, rel=1e-6)  # every pair favours birl
+
+
+def test_reference_trials_join_on_the_same_worlds_only(tmp_path):
+    import pandas as pd
+
+    from birl.experiments.table61 import _with_reference
+
+    ours = pd.DataFrame(
+        dict(
+            setting=[1, 1],
+            trial=[0, 1],
+            method="birl-converged",
+            root_seed=0,
+            world_seed=[11, 12],
+            ile_p1=[1.0, 2.0],
+        )
+    )
+    ref = pd.DataFrame(
+        dict(
+            setting=[1, 1, 1, 1],
+            trial=[0, 1, 2, 0],
+            method=["gpirl"] * 3 + ["maxent"],
+            root_seed=0,
+            world_seed=[11, 12, 13, 11],
+            ile_p1=[3.0, 4.0, 5.0, 6.0],
+        )
+    )
+    ref.to_csv(tmp_path / "trials.csv", index=False)
+    merged, methods = _with_reference(
+        ours, ["birl-converged"], {"root_seed": 0}, tmp_path / "trials.csv", ("gpirl",)
+    )
+    assert methods == ["birl-converged", "gpirl"]
+    assert sorted(merged[merged["method"] == "gpirl"]["trial"]) == [0, 1]  # trial 2: not ours
+    with pytest.raises(ValueError, match="root seed"):
+        _with_reference(ours, [], {"root_seed": 1}, tmp_path / "trials.csv", ("gpirl",))
+    ref.assign(world_seed=99).to_csv(tmp_path / "other.csv", index=False)
+    with pytest.raises(ValueError, match="other worlds"):
+        _with_reference(ours, [], {"root_seed": 0}, tmp_path / "other.csv", ("gpirl",))

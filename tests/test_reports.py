@@ -60,6 +60,8 @@ EXTRA_FIELDS = {
     "solver_called",
     "num_switches",
     "num_solver_calls",
+    "step_size",
+    "alpha_accept_prob",
 }
 
 

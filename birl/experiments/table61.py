@@ -512,8 +512,11 @@ def build_report(
     trials_csv.to_csv(out / "trials.csv", index=False)
 
     diag_all = diagnostics_summary(results)
-    diag_0 = _trial0_diagnostics(folders, results)
-    fig_blocks = _figures(folders, results, config, methods, out) if figures else []
+    # Rows joined from reference trials (run = -1) have no files in the run folders.
+    own = results[results["run"] >= 0]
+    own_methods = [m for m in methods if m in set(own["method"])]
+    diag_0 = _trial0_diagnostics(folders, own)
+    fig_blocks = _figures(folders, own, config, own_methods, out) if figures else []
 
     captions = {
         "ile_p1": "ILE, p = 1 (sum over states of the value lost)",

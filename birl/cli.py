@@ -229,11 +229,20 @@ def demo(
         0, metavar="SEED", help="root seed of the world, demonstrations and chains"
     ),
     samples: int = typer.Option(
-        50_000, min=1, metavar="N", help="iterations per chain after warm-up"
+        20_000,
+        min=1,
+        metavar="N",
+        help="iterations per chain of the first round after warm-up (the chains are extended, "
+        "doubling, until R-hat <= 1.05 and bulk ESS >= 400, or --max-samples)",
     ),
-    warmup: int = typer.Option(2500, min=0, metavar="N", help="warm-up iterations per chain"),
+    max_samples: int = typer.Option(
+        320_000, min=1, metavar="N", help="cap on the iterations per chain after warm-up"
+    ),
+    warmup: int = typer.Option(
+        5000, min=0, metavar="N", help="warm-up iterations per chain (the step adapts)"
+    ),
     thinning: int = typer.Option(
-        25, min=1, metavar="N", help="keep every n-th iteration (a divisor of --samples)"
+        20, min=1, metavar="N", help="keep every n-th iteration (a divisor of --samples)"
     ),
     highway: bool = typer.Option(True, help="also run the highway pipeline on the shipped file"),
     progress: bool = typer.Option(True, help="show a progress bar while sampling"),
@@ -244,12 +253,18 @@ def demo(
     _check_output_folder(out)
     if samples % thinning:
         raise UsageError(f"--samples ({samples}) must be a multiple of --thinning ({thinning})")
-    with _flags(num_samples="--samples", num_warmup="--warmup", thinning="--thinning"):
+    with _flags(
+        num_samples="--samples",
+        num_warmup="--warmup",
+        thinning="--thinning",
+        max_samples="--max-samples",
+    ):
         run_demo(
             out,
             seed=seed,
             num_warmup=warmup,
             num_samples=samples,
+            max_samples=max_samples,
             thinning=thinning,
             progress=progress,
             highway=highway,

@@ -83,6 +83,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=100_000, help="iterations per chain")
     ap.add_argument("--warmup", type=int, default=10_000)
+    ap.add_argument("--max-states", type=int, default=10_000, help="skip larger problems")
     args = ap.parse_args()
     cases = []
     w = objectworld.levine(n=16, determinism=0.7, seed=0)
@@ -96,6 +97,8 @@ def main():
     cases.append(("thesis 25x25 (S=625, K=32)", w.problem, demos, 0.05, 1.0))
     print(f"jax {jax.__version__}; 2 chains one after the other, compile excluded")
     for name, problem, demos, step, r_max in cases:
+        if problem.num_states > args.max_states:
+            continue
         problem = problem.replace(features=None, info={})
         out = {}
         for label, adapt in (("fixed", False), ("tuned", True)):

@@ -16,11 +16,14 @@ Run Table 6.1 (2 worker processes) and write its report under ``runs/table61/rep
   resumable (:func:`run_experiment`, :func:`experiment_command`);
 * :mod:`~birl.experiments.checkpoint` — PolicyWalk chains in checkpointed blocks
   (:func:`run_policywalk`);
+* :mod:`~birl.experiments.converge` — chains extended until they have mixed
+  (:func:`run_until_converged`);
 * :mod:`~birl.experiments.table61` — tables, figures, diagnostics and an HTML index of a run
   (:func:`build_report`).
 """
 
 from birl.experiments.checkpoint import PolicyWalkRun, run_policywalk
+from birl.experiments.converge import ConvergedRun, NotConvergedWarning, run_until_converged
 from birl.experiments.folder import RunFolder, TrialFailure
 from birl.experiments.methods import (
     METHODS,
@@ -45,6 +48,8 @@ from birl.experiments.runner import (
 from birl.experiments.trials import TrialOutcome, TrialSeeds, build_trial, run_trial, trial_seeds
 
 __all__ = [
+    "ConvergedRun",
+    "NotConvergedWarning",
     "DEFAULT_METHODS",
     "METHODS",
     "UNAVAILABLE",
@@ -69,6 +74,7 @@ __all__ = [
     "parse_settings",
     "run_experiment",
     "run_policywalk",
+    "run_until_converged",
     "run_trial",
     "trial_seeds",
 ]

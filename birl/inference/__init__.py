@@ -1,8 +1,16 @@
 """Solvers and the PolicyWalk MCMC kernel."""
 
+from birl.inference.convergence import ess_bulk, rank_normalised_rhat, summarise_convergence
 from birl.inference.exact import ExactPolicyState, ExactSolver, SolveInfo
 from birl.inference.nuts import NUTSRun, differentiable_q, nuts_model, run_nuts
-from birl.inference.policywalk import PolicyWalk, PolicyWalkState, policywalk_step
+from birl.inference.policywalk import (
+    PolicyWalk,
+    PolicyWalkInfo,
+    PolicyWalkState,
+    dual_averaging,
+    policywalk_kernel,
+    policywalk_step,
+)
 from birl.inference.random_walk import expected_range, random_walk_candidates
 
 __all__ = [
@@ -10,14 +18,20 @@ __all__ = [
     "ExactSolver",
     "NUTSRun",
     "PolicyWalk",
+    "PolicyWalkInfo",
     "PolicyWalkState",
     "SolveInfo",
     "differentiable_q",
+    "dual_averaging",
+    "ess_bulk",
     "expected_range",
     "nuts_model",
+    "policywalk_kernel",
     "policywalk_step",
+    "rank_normalised_rhat",
     "random_walk_candidates",
     "run_nuts",
+    "summarise_convergence",
 ]
 
 

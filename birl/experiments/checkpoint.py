@@ -41,6 +41,7 @@ from jax import lax
 from birl.experiments.storage import atomic_write_npz, read_npz
 from birl.inference import ExactSolver, PolicyWalk
 from birl.models import Demonstrations, Problem
+from birl.models.likelihood import _positive
 
 __all__ = ["CHECKPOINT_FORMAT", "PolicyWalkRun", "clear_compiled_cache", "run_policywalk"]
 
@@ -300,16 +301,25 @@ def _count(name: str, value, low: int) -> int:
     return int(value)
 
 
-def _positive_step(step_size) -> float:
-    if isinstance(step_size, bool):
-        raise TypeError(f"step_size must be a positive number; got {step_size!r}")
-    try:
-        step = float(step_size)
-    except (TypeError, ValueError):
-        raise TypeError(f"step_size must be a positive number; got {step_size!r}") from None
-    if not (np.isfinite(step) and step > 0):
-        raise ValueError(f"step_size must be a positive number; got {step_size!r}")
-    return step
+def _check_run_inputs(problem, demos) -> None:
+    if not isinstance(problem, Problem):
+        raise TypeError(f"problem must be a birl Problem; got {type(problem).__name__}")
+    if not isinstance(demos, Demonstrations):
+        raise TypeError(f"demos must be birl Demonstrations; got {type(demos).__name__}")
+
+
+def _kernel_options(
+    step_size, adapt_step_size, target_accept_prob, redraw_prob, shift_move
+) -> dict:
+    """The :class:`PolicyWalk` arguments of a run (they key its compiled program); the step
+    is checked here, before anything is compiled."""
+    return {
+        "step_size": _positive("step_size", step_size),
+        "adapt_step_size": adapt_step_size,
+        "target_accept_prob": float(target_accept_prob),
+        "redraw_prob": float(redraw_prob),
+        "shift_move": bool(shift_move),
+    }
 
 
 def _load_checkpoint(path: Path, signature: str):
@@ -418,10 +428,7 @@ def run_policywalk(
     ((2, 20, 2), (2, 20))
     """
     start_time = time.perf_counter()
-    if not isinstance(problem, Problem):
-        raise TypeError(f"problem must be a birl Problem; got {type(problem).__name__}")
-    if not isinstance(demos, Demonstrations):
-        raise TypeError(f"demos must be birl Demonstrations; got {type(demos).__name__}")
+    _check_run_inputs(problem, demos)
     num_warmup = _count("num_warmup", num_warmup, 0)
     num_samples = _count("num_samples", num_samples, 1)
     num_chains = _count("num_chains", num_chains, 1)
@@ -432,20 +439,15 @@ def run_policywalk(
             f"every chain records num_samples / thinning draws"
         )
     num_draws = num_samples // thinning
-    _positive_step(step_size)
+    options = _kernel_options(
+        step_size, adapt_step_size, target_accept_prob, redraw_prob, shift_move
+    )
     block = (
         num_draws if checkpoint_every is None else _count("checkpoint_every", checkpoint_every, 1)
     )
     block = min(block, num_draws)
     solver = ExactSolver() if solver is None else solver
     leaves = _demo_leaves(problem, demos)
-    options = {
-        "step_size": float(step_size),
-        "adapt_step_size": adapt_step_size,
-        "target_accept_prob": float(target_accept_prob),
-        "redraw_prob": float(redraw_prob),
-        "shift_move": bool(shift_move),
-    }
     comp = _compiled(model, problem, solver, options, leaves, model_kwargs, block)
     leaves = tuple(jnp.asarray(x) for x in leaves)
     keys = [rng_key] if num_chains == 1 else list(jax.random.split(rng_key, num_chains))

@@ -27,10 +27,11 @@ import numpy as np
 
 from birl.experiments.checkpoint import (
     PolicyWalkRun,
+    _check_run_inputs,
     _compiled,
     _count,
     _demo_leaves,
-    _positive_step,
+    _kernel_options,
 )
 from birl.inference import ExactSolver
 from birl.inference.convergence import ConvergenceSummary, summarise_convergence
@@ -135,10 +136,7 @@ def run_until_converged(
     ('converged', 4)
     """
     start = time.perf_counter()
-    if not isinstance(problem, Problem):
-        raise TypeError(f"problem must be a birl Problem; got {type(problem).__name__}")
-    if not isinstance(demos, Demonstrations):
-        raise TypeError(f"demos must be birl Demonstrations; got {type(demos).__name__}")
+    _check_run_inputs(problem, demos)
     num_warmup = _count("num_warmup", num_warmup, 0)
     num_samples = _count("num_samples", num_samples, 1)
     max_samples = _count("max_samples", max_samples, 1)
@@ -154,17 +152,12 @@ def run_until_converged(
         raise ValueError(f"rhat_max must be a number >= 1; got {rhat_max!r}")
     if not (np.isfinite(ess_min) and ess_min > 0):
         raise ValueError(f"ess_min must be a positive number; got {ess_min!r}")
-    _positive_step(step_size)
+    options = _kernel_options(
+        step_size, adapt_step_size, target_accept_prob, redraw_prob, shift_move
+    )
     solver = ExactSolver() if solver is None else solver
     block = num_samples // thinning
     leaves = _demo_leaves(problem, demos)
-    options = {
-        "step_size": float(step_size),
-        "adapt_step_size": adapt_step_size,
-        "target_accept_prob": float(target_accept_prob),
-        "redraw_prob": float(redraw_prob),
-        "shift_move": bool(shift_move),
-    }
     comp = _compiled(model, problem, solver, options, leaves, model_kwargs, block)
     leaves = tuple(jnp.asarray(x) for x in leaves)
     keys = list(jax.random.split(rng_key, num_chains))

@@ -40,6 +40,7 @@ from numpyro.distributions import constraints
 from numpyro.infer.mcmc import MCMCKernel
 from numpyro.infer.util import compute_log_probs, log_density
 
+from birl.models.likelihood import _positive
 from birl.models.problem import Problem
 
 __all__ = [
@@ -429,15 +430,13 @@ class PolicyWalk(MCMCKernel):
     ):
         if not callable(model):
             raise TypeError(f"model must be a NumPyro model function; got {model!r}")
-        step = _positive_float("step_size", step_size)
-        if not any(adapt_step_size is m or adapt_step_size == m for m in ADAPT_MODES) or (
-            isinstance(adapt_step_size, str) and adapt_step_size not in ADAPT_MODES
-        ):
+        step = _positive("step_size", step_size)
+        if not (isinstance(adapt_step_size, bool) or adapt_step_size in ADAPT_MODES[2:]):
             raise ValueError(
                 f"adapt_step_size must be True, False, 'global' or 'per_state'; got "
                 f"{adapt_step_size!r}"
             )
-        target = _positive_float("target_accept_prob", target_accept_prob)
+        target = _positive("target_accept_prob", target_accept_prob)
         if not target < 1:
             raise ValueError(f"target_accept_prob must lie in (0, 1); got {target_accept_prob}")
         for name in ("init", "propose", "q_values"):
@@ -449,16 +448,16 @@ class PolicyWalk(MCMCKernel):
         self._model = model
         self.solver = solver
         self.step_size = step
-        self.adapt_step_size = False if adapt_step_size is False else adapt_step_size
+        self.adapt_step_size = adapt_step_size
         self.per_state = adapt_step_size == "per_state"
         self.target_accept_prob = target
-        self.alpha_step_size = _positive_float("alpha_step_size", alpha_step_size)
+        self.alpha_step_size = _positive("alpha_step_size", alpha_step_size)
         if not (isinstance(redraw_prob, int | float) and 0.0 <= redraw_prob < 1.0):
             raise ValueError(f"redraw_prob must lie in [0, 1); got {redraw_prob!r}")
         self.redraw_prob = float(redraw_prob)
         self.shift_move = bool(shift_move)
         self.max_step_size = (
-            None if max_step_size is None else _positive_float("max_step_size", max_step_size)
+            None if max_step_size is None else _positive("max_step_size", max_step_size)
         )
 
     @property
@@ -645,16 +644,6 @@ class PolicyWalk(MCMCKernel):
         if jnp.ndim(state.i) > 0:  # chain_method="vectorized": a leading chain axis
             return jax.vmap(step)(state)
         return step(state)
-
-
-def _positive_float(name, value) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a positive number; got {value!r}") from None
-    if not (np.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be a positive number; got {value}")
-    return v
 
 
 def policywalk_step(state: PolicyWalkState, **kwargs) -> PolicyWalkState:

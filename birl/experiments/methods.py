@@ -14,6 +14,9 @@ a Bayesian method. :data:`METHODS` registers them by name:
                   until every state's R-hat ≤ 1.05 and bulk ESS ≥ 400
                   (:mod:`birl.experiments.converge`); its diagnostics record
                   ``converged``, ``rhat_max``, ``ess_bulk_min``
+``birl-mc``       ``birl-converged`` on the thesis pipeline's MDP: grid and random-walk
+                  candidates (Alg. 6), transitions counted online from the simulator
+                  (Alg. 7/8, :mod:`birl.experiments.online_model`), never the exact tensor
 ``birl-gp``       the same with ``prior="gp"`` — registered only if
                   :func:`birl.models.birl_model` accepts it (``"gp" in birl.models.PRIORS``)
 ``birl-trpo``     PolicyWalk + ``TRPOSolver`` — registered only if ``birl.inference.trpo``
@@ -28,26 +31,19 @@ a Bayesian method. :data:`METHODS` registers them by name:
 ``prior``         reference: one reward drawn from the uniform prior on ``[-1, 1]^S``
 ================  =========================================================================
 
-The BIRL learned reward is the posterior mean over all chains and draws. Chain lengths are
-fixed per method (not per setting) and chosen for speed: 2 chains × (5,000 warm-up + 10,000
-iterations), every 20th recorded (500 draws per chain), i.e. 30,000 proposals per trial — about
-0.6 s on the 16-state setting 1 and 2–4 s on the 100-state setting 5 on one core, once the
-chain is compiled (it is compiled once per setting and worker, see
-:mod:`birl.experiments.checkpoint`). Chains 4× longer (20,000 + 60,000 iterations) moved the
-mean ILE (p = 1) of 6 setting-5 trials from 22.5 to 21.5, within their spread (its posterior
-is wide: 80 pairs for 100 states), so the table is not limited by mixing.
+The BIRL learned reward is the posterior mean over all chains and draws. ``birl-exact``,
+``birl-gp`` and ``birl-trpo`` run fixed lengths (2 chains; ``birl-exact`` 5,000 warm-up +
+10,000 iterations, every 20th recorded) with the fixed lattice step of the first committed
+table; their chains often have not mixed (their worst-state R-hat is in each trial's
+diagnostics, and the reports mark such cells). ``birl-converged`` and ``birl-mc`` run until
+the convergence thresholds hold, and record whether they did. ``birl-nuts`` runs 4 chains of
+fixed length; its R-hat and ESS are recorded too. Speeds are measured in ``benchmarks/``.
 
 ``birl-gp`` uses the heuristic GP hyperparameters of each trial's features
 (:func:`birl.models.gp_prior.fit_gp_hyperparameters`: median length scales, ``σ_f = r_max / 2``,
-per-state variance ``ε ≥ δ²``). Its prior's matrices are constants of the compiled chain, so
-every trial compiles its own (~15 s of a loaded core, against ~2–4 s of sampling).
-``birl-trpo`` runs 2 chains × (500 + 2,000) iterations, every 5th recorded, with cut TRPO
-batches (:func:`_quick_trpo_config`): every stale proposal is a warm TRPO re-solve on the host
-(its improvement step, then TRPO iterations until one gains less than ``warm_tol``), 8–28%
-of proposals (mean over 10 trials, setting 1 to setting 5). At this length the exact
-chain's mean ILE over 10 trials is already small on settings 1–2 (0.68 on setting 1, 0.39 at
-2 × (3,000 + 12,000); 1.61 on setting 2), so there the TRPO row compares like with like at a
-sixth of the exact row's proposals; on settings 3–5 it is too short for either solver.
+per-state variance ``ε ≥ δ²``). ``birl-trpo`` runs 2 chains × (500 + 2,000) iterations,
+every 5th recorded, with cut TRPO batches (:func:`_quick_trpo_config`): every stale proposal
+is a TRPO re-solve on the host.
 """
 
 from __future__ import annotations
@@ -57,7 +53,7 @@ import functools
 import importlib
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -65,7 +61,15 @@ import numpy as np
 
 from birl.domains.objectworld_thesis import ThesisWorld, simulate
 from birl.experiments.checkpoint import run_policywalk
-from birl.inference.lbfgs import GPIRLConfig, fit_gpirl, fit_maxent
+from birl.experiments.method_configs import (
+    BIRLConfig,
+    GPIRLMethodConfig,
+    MaxEntMethodConfig,
+    NUTSConfig,
+    ReferenceConfig,
+    TrialResult,
+)
+from birl.inference.lbfgs import fit_gpirl, fit_maxent
 from birl.models import PRIORS, Demonstrations, birl_model, reward_prior
 from birl.models.gpirl import discretise_angle_problem
 
@@ -84,202 +88,19 @@ __all__ = [
 ]
 
 
-# --------------------------------------------------------------------------- result
-@dataclass(frozen=True, kw_only=True, eq=False)
-class TrialResult:
-    """What a method returns for one trial.
-
-    Attributes
-    ----------
-    method : str
-    reward : numpy.ndarray, shape (S,)
-        The learned reward (a BIRL method's posterior mean).
-    wall_time : float
-        Seconds the method took (compilation included).
-    posterior : numpy.ndarray, shape (chain, draw, S), optional
-        Posterior reward draws (Bayesian methods).
-    sample_stats : dict of numpy.ndarray (chain, draw), optional
-        The kernel's extra fields for the recorded draws.
-    diagnostics : dict of str → scalar
-        Method-specific numbers (acceptance rate, solver calls, objective, evaluations, ...).
-    """
-
-    method: str
-    reward: np.ndarray
-    wall_time: float
-    posterior: np.ndarray | None = None
-    sample_stats: dict | None = None
-    diagnostics: dict = field(default_factory=dict)
-
-    def __post_init__(self):
-        r = np.asarray(self.reward, dtype=np.float64)
-        if r.ndim != 1 or not np.all(np.isfinite(r)):
-            raise ValueError(
-                f"{self.method}: the learned reward must be a finite array of shape (S,); got "
-                f"shape {r.shape}" + ("" if r.ndim != 1 else " with NaN or infinite entries")
-            )
-        object.__setattr__(self, "reward", r)
-        if self.posterior is not None:
-            p = np.asarray(self.posterior)
-            if p.ndim != 3 or p.shape[-1] != r.shape[0]:
-                raise ValueError(
-                    f"{self.method}: posterior draws must have shape (chain, draw, S) with "
-                    f"S = {r.shape[0]}; got {p.shape}"
-                )
-            object.__setattr__(self, "posterior", p)
-            for name, v in (self.sample_stats or {}).items():
-                if np.shape(v) != p.shape[:2]:
-                    raise ValueError(
-                        f"{self.method}: sample stat {name!r} must have shape (chain, draw) = "
-                        f"{p.shape[:2]}; got {np.shape(v)}"
-                    )
-        elif self.sample_stats:
-            raise ValueError(f"{self.method}: sample_stats given without posterior draws")
-
-
-# --------------------------------------------------------------------------- configs
-@dataclass(frozen=True, kw_only=True)
-class BIRLConfig:
-    """PolicyWalk settings of the BIRL methods (defaults: the thesis worlds, see the module)."""
-
-    prior: str = "uniform"
-    """Reward prior of :func:`birl.models.birl_model`."""
-    r_max: float = 1.0
-    """Half-width of the uniform prior's box ``[-r_max, r_max]^S``."""
-    step_size: float = 0.1
-    """Lattice step ``δ`` (divides ``r_max``)."""
-    alpha: float = 5.0
-    """Expert rationality ``α`` of the likelihood."""
-    num_chains: int = 2
-    """Chains, run one after the other."""
-    num_warmup: int = 5000
-    """Discarded iterations per chain."""
-    num_samples: int = 10000
-    """Iterations per chain after warm-up."""
-    thinning: int = 20
-    """Every ``thinning``-th iteration is recorded."""
-    solver: str = "exact"
-    """``"exact"`` (:class:`~birl.inference.ExactSolver`) or ``"trpo"``."""
-    trpo: Any = None
-    """A ``TRPOConfig`` for ``solver="trpo"`` (``None``: the solver's defaults)."""
-    adapt_step_size: Any = False
-    """Adapt the lattice step during warm-up (:class:`birl.inference.PolicyWalk`). ``False``
-    for the methods of the committed Table 6.1, which used the fixed step."""
-    redraw_prob: float = 0.0
-    """Share of coordinate moves that redraw from the box (0: the committed table's kernel)."""
-    shift_move: bool = False
-    """Follow each coordinate move by the shift move ``R ± δ·1``."""
-    converge: bool = False
-    """Run :func:`birl.experiments.converge.run_until_converged` (``num_chains`` chains,
-    first round ``num_samples``, doubling to ``max_samples``) instead of fixed lengths."""
-    max_samples: int = 320_000
-    """Cap on the iterations per chain of a converging run."""
-    rhat_max: float = 1.05
-    """R-hat threshold of a converging run."""
-    ess_min: float = 400.0
-    """Bulk-ESS threshold of a converging run."""
-
-    def __post_init__(self):
-        if self.solver not in ("exact", "trpo"):
-            raise ValueError(f"BIRLConfig.solver must be 'exact' or 'trpo'; got {self.solver!r}")
-        for name in ("num_chains", "num_samples", "thinning"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"BIRLConfig.{name} must be an integer >= 1; got {v!r}")
-        if isinstance(self.num_warmup, bool) or not isinstance(self.num_warmup, int):
-            raise ValueError(f"BIRLConfig.num_warmup must be an integer; got {self.num_warmup!r}")
-        if self.num_warmup < 0:
-            raise ValueError(f"BIRLConfig.num_warmup must be >= 0; got {self.num_warmup}")
-        if self.num_samples % self.thinning:
-            raise ValueError(
-                f"BIRLConfig.num_samples ({self.num_samples}) must be a multiple of thinning "
-                f"({self.thinning})"
-            )
-        for name in ("r_max", "step_size", "alpha"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
-                raise ValueError(f"BIRLConfig.{name} must be a positive number; got {v!r}")
-
-
-@dataclass(frozen=True, kw_only=True)
-class NUTSConfig:
-    """NUTS settings of ``birl-nuts`` (:func:`birl.inference.run_nuts`).
-
-    Chosen on training seeds of thesis settings 1, 4 and 5 (not the table's trial seeds), see
-    :func:`_nuts`.
-    """
-
-    prior: str = "uniform"
-    """Reward prior of :func:`birl.models.birl_model`."""
-    r_max: float = 1.0
-    """Half-width of the uniform prior's box ``[-r_max, r_max]^S``."""
-    alpha: Any = None
-    """Expert rationality ``α`` (a float or a hyperprior); ``None``: that of ``birl-exact``."""
-    num_chains: int = 4
-    """Chains, from over-dispersed starts, run one after the other."""
-    num_warmup: int = 500
-    """Adaptation iterations per chain (discarded)."""
-    num_samples: int = 1000
-    """Recorded iterations per chain."""
-    target_accept_prob: float = 0.8
-    """Dual-averaging target of the step size."""
-    max_tree_depth: int = 10
-    """Largest NUTS tree (``2^depth − 1`` leapfrog steps)."""
-
-    def __post_init__(self):
-        for name in ("num_chains", "num_samples", "max_tree_depth"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"NUTSConfig.{name} must be an integer >= 1; got {v!r}")
-        if isinstance(self.num_warmup, bool) or not isinstance(self.num_warmup, int):
-            raise ValueError(f"NUTSConfig.num_warmup must be an integer; got {self.num_warmup!r}")
-        if self.num_warmup < 0:
-            raise ValueError(f"NUTSConfig.num_warmup must be >= 0; got {self.num_warmup}")
-        if not 0.0 < self.target_accept_prob < 1.0:
-            raise ValueError(
-                f"NUTSConfig.target_accept_prob must lie in (0, 1); got {self.target_accept_prob}"
-            )
-
-
-@dataclass(frozen=True, kw_only=True)
-class GPIRLMethodConfig:
-    """GPIRL on the discretised angle (the reference's defaults)."""
-
-    num_directions: int = 8
-    """Compass directions of the discretisation."""
-    num_inducing: int = 64
-    """Inducing states (demonstrated states padded at random)."""
-    restarts: int = 5
-    """Random starts of ``u``."""
-    gpirl: GPIRLConfig = field(default_factory=GPIRLConfig)
-    """Kernel initialisation, priors and tolerances."""
-
-
-@dataclass(frozen=True, kw_only=True)
-class MaxEntMethodConfig:
-    """MaxEnt IRL on the discretised angle, linear in the world's features."""
-
-    num_directions: int = 8
-    """Compass directions of the discretisation."""
-    l2: float = 0.0
-    """Weight of the Gaussian penalty on the weights (0: maximum likelihood)."""
-    restarts: int = 1
-    """Random starts (the objective is concave)."""
-
-
-@dataclass(frozen=True, kw_only=True)
-class ReferenceConfig:
-    """The reference rows: the zero reward and a draw from the uniform prior."""
-
-    r_max: float = 1.0
-    """Half-width of the uniform prior the ``prior`` row draws from."""
-
-
 # --------------------------------------------------------------------------- methods
 def _birl(world, demos: Demonstrations, rng_key, config: BIRLConfig) -> TrialResult:
     start = time.perf_counter()
     problem = world.problem
-    prior_kwargs = {}
+    prior_kwargs, extra = {}, {}
+    if config.transition == "monte_carlo":
+        from birl.experiments.online_model import monte_carlo_problem
+
+        rng_key, model_key = jax.random.split(rng_key)
+        problem, model_info = monte_carlo_problem(
+            world, demos, model_key, samples_per_candidate=config.samples_per_candidate
+        )
+        extra.update(model_info)
     if config.prior == "gp":
         from birl.models.gp_prior import fit_gp_hyperparameters
 
@@ -309,7 +130,6 @@ def _birl(world, demos: Demonstrations, rng_key, config: BIRLConfig) -> TrialRes
         alpha=config.alpha,
         **prior_kwargs,
     )
-    extra = {}
     if config.converge:
         from birl.experiments.converge import run_until_converged
 
@@ -323,7 +143,7 @@ def _birl(world, demos: Demonstrations, rng_key, config: BIRLConfig) -> TrialRes
             **common,
         )
         run = out.run
-        extra = {
+        extra |= {
             "converged": bool(out.converged),
             "rhat_max": float(out.summary.rhat_max),
             "ess_bulk_min": float(out.summary.ess_bulk_min),
@@ -359,21 +179,9 @@ def _nuts(world, demos: Demonstrations, rng_key, config: NUTSConfig) -> TrialRes
     in warm-up. The features are dropped from the lifted MDP, so the trials of a setting share
     one compiled chain (its compilation is in the first trial's ``wall_time``).
 
-    Measured on training seeds (not the table's trial seeds), ``α = 5``, on the shared 2-core
-    machine under a load of 6–8 processes (times are several-fold those of an idle core):
-
-    ========  ====  ===========  ============  ===========  ============  ===========
-    setting   seed  worst R-hat  min bulk ESS  leapfrog/it  sampling (s)  compile (s)
-    ========  ====  ===========  ============  ===========  ============  ===========
-    1 (16)    1000  1.0028       2,777         14.3         25            66
-    1 (16)    1001  1.0034       1,465         21.8         16            49
-    4 (64)    1000  1.0043       1,710         32.6         228           45
-    5 (100)   1000  1.0036       2,438         63.0         490           73
-    ========  ====  ===========  ============  ===========  ============  ===========
-
-    no divergences; acceptance 0.84–0.89. With 4,000 draws the worst of 16–100 split R-hats
-    sits at 1.003–1.004, well inside the 1.01 target; settings 2–3 and more seeds are still
-    to be measured.
+    The lengths were chosen on training seeds of settings 1, 4 and 5 (not the table's trial
+    seeds), ``α = 5``: worst split R-hat 1.003–1.004, minimum bulk ESS ≥ 1,465, no divergences
+    (the timings are in ``benchmarks/ess_nuts.py`` and the changelog).
     """
     from birl.inference.nuts import run_nuts
     from birl.reports.diagnostics import run_diagnostics
@@ -571,6 +379,14 @@ def _registry():
             "R-hat <= 1.05 and bulk ESS >= 400 (cap 320,000 per chain)",
         ),
     }
+    methods["birl-mc"] = Method(
+        "birl-mc",
+        _birl,
+        dataclasses.replace(methods["birl-converged"].config, transition="monte_carlo"),
+        "birl",
+        "birl-converged on the lifted MDP counted online from the simulator over the grid and "
+        "random-walk candidates (thesis Alg. 6-8), not the exact tensor",
+    )
     unavailable = {}
     if "gp" in PRIORS:
         methods["birl-gp"] = Method(

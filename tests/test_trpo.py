@@ -378,8 +378,9 @@ def test_nonfinite_parameters_raise_divergence_error(small):
     n_params = num_parameters(2, cfg.hidden_sizes)
     with pytest.raises(TRPODivergenceError, match="warm-start parameters are not finite"):
         trpo_solve(problem, sim, reward, config=cfg, seed=0, params=np.full(n_params, np.nan))
-    # From inside the jitted kernel the error crosses the host callback with its message.
-    solver = TRPOSolver(sim, config=cfg)
+    # From inside the jitted kernel the error crosses the host callback with its message (a
+    # warm re-solve: only resolve="warm" starts a solve from the state's parameters).
+    solver = TRPOSolver(sim, config=TRPOConfig(**TINY, resolve="warm"))
     r = jnp.asarray(reward, jnp.float32)
     state = solver.init(problem, r, jax.random.key(0))
     forced = state._replace(params=jnp.full_like(state.params, jnp.nan), lead=state.lead - 1e9)
@@ -413,8 +414,10 @@ def test_kernel_state_values_and_rank_one_update(small):
 
 
 def test_propose_resolves_only_when_stale(small):
+    # The staleness check belongs to resolve="warm" (resolve="scratch" solves every new
+    # reward); the lead baseline lets a tiny move count as not stale.
     problem, sim, reward = small
-    solver = TRPOSolver(sim, config=TRPOConfig(**TINY))
+    solver = TRPOSolver(sim, config=TRPOConfig(**TINY, resolve="warm", staleness_baseline=True))
     r = jnp.asarray(reward, jnp.float32)
     st = solver.init(problem, r, jax.random.key(0))
     propose = jax.jit(lambda st, r, d, k: solver.propose(problem, st, r, 2, d, k))
@@ -517,8 +520,10 @@ def test_chain_policy_tracks_the_lifted_optimum():
     args, kw = (problem, demos), dict(prior="uniform", r_max=1.0, alpha=5.0)
     gaps = {}
     for improve in (True, False):
+        # the warm path (resolve="warm") with the lead baseline, as this test was written for
         cfg = TRPOConfig(batch_size=2000, cold_iterations=60, warm_iterations=8,
-                         warm_improvement=improve)  # fmt: skip
+                         warm_improvement=improve, resolve="warm",
+                         staleness_baseline=True)  # fmt: skip
         kernel = PolicyWalk(birl_model, solver=TRPOSolver(world.simulator, config=cfg),
                             step_size=0.1)  # fmt: skip
         state = kernel.init(jax.random.key(5), 0, None, args, kw)

@@ -1,39 +1,39 @@
-"""TRPO policy solver for PolicyWalk (PyTorch; the only module of the package importing torch).
+"""TRPO policy solver for PolicyWalk (PyTorch, with :mod:`~birl.inference.trpo_optim`).
 
 The Gaussian MLP policy ``u ~ N(f_θ(x̂_s), exp(ℓ)²)``, ``a = wrap(c + w·u)``, its flat
 parameters, the Monte Carlo dynamics and the kernel-side arithmetic (rank-1 updates, the
-staleness check) live in :mod:`birl.inference.trpo_kernel` (numpy/JAX, no torch); this module
-holds the optimiser and the solver object. The simulator always receives the real action —
-taken modulo ``2π`` for an angle, clipped for an acceleration — never a candidate index.
+staleness check) live in :mod:`birl.inference.trpo_kernel` (numpy/JAX, no torch), the
+settings in :mod:`birl.inference.trpo_config`, the closed-form ``T_π`` in
+:mod:`birl.inference.trpo_transition` and the TRPO iteration itself (natural gradient, trust
+region, line search) in :mod:`birl.inference.trpo_optim`; this module holds the solve and the
+solver object. The simulator always receives the real action — taken modulo ``2π`` for an
+angle, clipped for an acceleration — never a candidate index.
 
-The TRPO iteration itself (natural gradient, trust region, line search) is in
-:mod:`birl.inference.trpo_optim`.
+**Cold start.** ``init_policy="lifted"`` (default) first fits the mean (L-BFGS) to the means
+of the lifted MDP's optimal candidates for the reward (policy iteration on
+``problem.transition``) and sets the std to the candidates' ``σ``; TRPO then refines it
+(continuous means between the candidates, a smaller std). ``init_policy="random"`` starts
+from fresh parameters (a near-constant mean, std 1 in ``u``) and TRPO alone learns the
+policy: on thesis settings 1–3 a cold solve with the default settings ends within 5% (relative
+L1 of ``V``) of the lifted optimum (``tests/test_trpo_learning.py``). Both starts are
+functions of the reward alone.
 
-**Cold start.** With ``init_policy="lifted"`` (default) the mean is first fitted (L-BFGS) to
-the means of the lifted MDP's optimal candidates for the reward (policy iteration on
-``problem.transition``) and the std set to the candidates' ``σ``; TRPO then refines it
-(continuous means between the candidates, a smaller std). From a constant initial mean a
-Gaussian policy stalls on plateaus — against a wall many angles give the same move, so small
-changes have no advantage — and on the thesis Object-World 100 iterations from a random
-start left 5–30% of the optimal value. ``"random"`` keeps the plain start.
-
-**In PolicyWalk** ``init`` runs a cold solve and ``propose`` a warm one when the cached
-policy is stale: first a policy-improvement step — at every state where a cached candidate
-beats the policy by more than ``staleness_tol`` under the proposed reward, the mean is moved
-to the best candidate's by a minimum-norm Gauss–Newton fit from ``θ``
-(``warm_improvement``, :func:`birl.inference.trpo_kernel.improvement_targets`) — then
-at most ``warm_iterations`` TRPO iterations. (Trust-region steps alone cannot follow an
-optimal action that jumps as the reward moves: in a setting-1 chain the policy's value fell
-2–10 below the lifted optimum in every state; with the step it stays within about 0.3.)
-A warm re-solve stops early (``warm_tol``): each iteration's ``V^π`` replays one random
-stream, and once an iteration raises the mean of ``V^π`` over states by less than
-``warm_tol`` the better of the last two iterates is kept. After the improvement step the
-trust-region iterations mostly gain nothing — on setting-2 chains every iteration's gain
-was within ±0.01, while on setting 5 a sixth of the re-solves gained about 0.13 per
-iteration — so most re-solves take one TRPO step and the ones still improving take them
-all. Both run on the host through ``jax.pure_callback`` with numpy and torch seeds derived
-from the kernel's key; see :mod:`birl.inference.trpo_kernel`.
-``torch.set_num_threads(1)`` holds during a solve (and torch's LAPACK does its linear solves).
+**In PolicyWalk** (see :class:`TRPOSolver` for the target the chain samples) ``propose``
+scores every proposal ``R̃`` with ``Q_TRPO(R̃)``: a solve from scratch with the chain's fixed
+random numbers, memoised per reward (``resolve="scratch"``, default). The legacy
+``resolve="warm"`` keeps the cached policy unless it is stale and otherwise warm re-solves
+from it: first a policy-improvement step — at every stale state (a cached candidate beats
+the policy by more than ``staleness_tol`` under the proposed reward) the mean is moved to
+the best candidate's by a minimum-norm Gauss–Newton fit from ``θ`` that holds the other
+states' means (``warm_improvement``,
+:func:`birl.inference.trpo_kernel.improvement_targets`) — then at most ``warm_iterations``
+TRPO iterations, stopping early (``warm_tol``) once an iteration raises the mean of ``V^π``
+over states by less than ``warm_tol`` (each iteration's ``V^π`` replays one random stream).
+Its ``Q`` depends on the chain's history, so that chain has no defined target; the delayed
+acceptance kernel (:mod:`birl.inference.delayed_acceptance`) makes the valid chain cheap.
+Solves run on the host through ``jax.pure_callback`` with numpy and torch seeds derived from
+the chain's key. ``torch.set_num_threads(1)`` holds during a solve (and torch's LAPACK does
+its linear solves).
 """
 
 from __future__ import annotations
@@ -41,6 +41,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -78,6 +79,7 @@ from birl.inference.trpo_optim import (
     torch,
     trpo_step,
 )
+from birl.inference.trpo_transition import closed_form_policy_transition
 from birl.models.problem import Problem
 
 require_extra("the TRPO solver (solver='trpo', method birl-trpo)", ("torch",), "trpo")
@@ -154,7 +156,8 @@ def _seeds(config: TRPOConfig, seed: int, stream: int):
 
 
 def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed: int,
-               params=None, iterations=None, record=False, targets=None) -> TRPOResult:  # fmt: skip
+               params=None, iterations=None, record=False, targets=None,
+               policy_transition=None) -> TRPOResult:  # fmt: skip
     """Optimise the Gaussian policy for ``reward`` by TRPO on rollouts of ``simulator``.
 
     Parameters
@@ -180,6 +183,15 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
         entries), then the TRPO iterations run (see :func:`_improve` and
         :func:`birl.inference.trpo_kernel.improvement_targets`). A warm solve stops early
         once an iteration gains less than ``config.warm_tol`` in mean ``V^π``.
+    policy_transition : callable ``(means (S,), std) -> T_π (S, S)``, optional
+        The Gaussian policy's transition in closed form (action units, e.g.
+        :func:`birl.inference.trpo_transition.thesis_policy_transition`): the advantages'
+        ``V^π`` is then exact; else ``T_π`` is estimated by ``config.policy_samples``
+        simulator draws per state.
+
+    The solve is a deterministic function of ``(problem, reward, config, seed, params,
+    targets)``: every random number comes from generators seeded with ``config.seed`` and
+    ``seed``, whatever the reward.
 
     References
     ----------
@@ -230,8 +242,11 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
     crn = np.random.SeedSequence([int(config.seed), int(seed) & 0xFFFFFFFF, 2])
     history, last = [], None
 
-    def policy_value(mean_u, std_u, gen, it):  # exact V^π of the Monte Carlo T_π
-        t_pi = tk.estimate_rows(simulator, space, c + w * mean_u, w * std_u, n_mc, gen)
+    def policy_value(mean_u, std_u, gen, it):  # exact V^π of the (Monte Carlo) T_π
+        if policy_transition is not None:
+            t_pi = policy_transition(c + w * mean_u, w * std_u)
+        else:
+            t_pi = tk.estimate_rows(simulator, space, c + w * mean_u, w * std_u, n_mc, gen)
         v = _solve(np.eye(S) - gamma * t_pi, r)
         if not np.all(np.isfinite(v)):
             raise _diverged("the policy's value V^π is not finite", it)
@@ -283,11 +298,36 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
 class TRPOSolver:
     """TRPO solver for PolicyWalk (see the module docstring); implements the solver protocol.
 
+    **The target.** With ``config.resolve="scratch"`` (default) a reward ``R`` is scored with
+
+        Q_TRPO(s, k; R) = R(s) + γ Σ_s' T[s, k, s'] V^{π_R}(s'),   V^{π_R} = (I − γ T_{π_R})⁻¹ R,
+
+    where ``π_R`` is the Gaussian policy of a TRPO solve for ``R`` from the start
+    ``config.init_policy`` (``"random"``: fixed initial parameters; ``"lifted"``: fitted to
+    the lifted optimum of ``R``) with every random number — initialisation, rollouts, the
+    Monte Carlo ``T_π`` — drawn from generators seeded with the chain's seed (fixed when the
+    chain starts, :attr:`TRPOPolicyState.seed`), and ``T_{π_R}`` in closed form where the
+    domain gives one (:mod:`birl.inference.trpo_transition`). ``Q_TRPO`` is a deterministic
+    function of ``R`` (bit for bit: :meth:`q_function`), so PolicyWalk with this solver is a
+    Metropolis–Hastings chain whose stationary distribution is the lattice posterior
+    ``p(R) Π_i p(a_i | s_i; α Q_TRPO(R))`` — the BIRL posterior with the TRPO policy's ``Q``
+    in place of ``Q*``. Chains with different seeds target slightly different posteriors
+    (their ``Q_TRPO`` differ by the solver's randomness); compare them as such. Each distinct
+    reward costs one solve, memoised on the host (``config.memo_size``).
+
+    With ``config.resolve="warm"`` the cached policy is kept while no candidate beats it and
+    is otherwise re-solved warm-started from it with the step's random numbers: faster, but
+    then ``Q`` depends on the chain's history and the chain has no defined target.
+
     Parameters
     ----------
     simulator : callable ``(states int (M,), actions float (M,), rng) -> next_states int (M,)``
         The domain's simulator (actions already wrapped or clipped onto the action space).
     config : TRPOConfig
+    policy_transition : ``"auto"``, None or callable ``(means (S,), std) -> T_π (S, S)``
+        The Gaussian policy's ``T_π`` in closed form. ``"auto"`` (default): the domain's, when
+        :func:`~birl.inference.trpo_transition.closed_form_policy_transition` recognises the
+        simulator (the thesis Object-World), else Monte Carlo; ``None``: always Monte Carlo.
 
     Examples
     --------
@@ -301,14 +341,20 @@ class TRPOSolver:
     >>> problem = Problem.continuous(T, action_space=ActionSpace.angle(),
     ...                              means=[0.0, np.pi], features=np.eye(3))
     >>> cfg = TRPOConfig(hidden_sizes=(8,), batch_size=200, cold_iterations=5)
-    >>> state = TRPOSolver(sim, config=cfg).init(problem, np.array([0., 0., 1.]),
-    ...                                          jax.random.key(0))
+    >>> solver = TRPOSolver(sim, config=cfg)
+    >>> state = solver.init(problem, np.array([0., 0., 1.]), jax.random.key(0))
     >>> state.value.shape, state.params.shape
     ((3,), (42,))
+    >>> q1 = solver.q_function(problem, np.array([0., 0., 1.]), seed=7)
+    >>> _ = solver.q_function(problem, np.array([1., 0., 0.]), seed=7)
+    >>> bool(np.array_equal(q1, solver.q_function(problem, np.array([0., 0., 1.]), seed=7)))
+    True
     """
 
     simulator: object
     config: TRPOConfig = field(default_factory=TRPOConfig)
+    policy_transition: object = "auto"
+    _memo: OrderedDict = field(default_factory=OrderedDict, init=False, repr=False)
 
     def __post_init__(self):
         if not callable(self.simulator):
@@ -318,50 +364,137 @@ class TRPOSolver:
             )
         if not isinstance(self.config, TRPOConfig):
             raise TypeError(f"config must be a TRPOConfig; got {type(self.config).__name__}")
+        pt = self.policy_transition
+        if isinstance(pt, str) and pt == "auto":
+            pt = closed_form_policy_transition(self.simulator)
+        elif not (pt is None or callable(pt)):
+            raise TypeError(
+                "policy_transition must be 'auto', None or a callable (means, std) -> T_π; got "
+                f"{pt!r}"
+            )
+        object.__setattr__(self, "_transition", pt)
+
+    @property
+    def closed_form(self) -> bool:
+        """Whether the policy's ``T_π`` is computed in closed form (else Monte Carlo)."""
+        return self._transition is not None
 
     # ------------------------------------------------------------------ host side
     def solve(self, problem: Problem, reward, *, seed: int, params=None, iterations=None,
               record=False, targets=None) -> TRPOResult:  # fmt: skip
-        """:func:`trpo_solve` with this solver's simulator and configuration (eager)."""
+        """:func:`trpo_solve` with this solver's simulator, configuration and ``T_π`` (eager)."""
         return trpo_solve(problem, self.simulator, reward, config=self.config, seed=seed,
                           params=params, iterations=iterations, record=record,
-                          targets=targets)  # fmt: skip
+                          targets=targets, policy_transition=self._transition)  # fmt: skip
 
     def policy_value(self, problem: Problem, reward, state: TRPOPolicyState) -> np.ndarray:
         """``V`` of the cached Gaussian policy under ``reward`` (its stored ``T_π``)."""
         return trpo_policy_value(problem, reward, state)
 
+    def _policy_rows(self, problem, params, seed):
+        """``T_π`` of ``params``: closed form, or Monte Carlo with the seed's fixed stream."""
+        means, std = tk.policy_means(problem, params, self.config)
+        if self._transition is not None:
+            return np.asarray(self._transition(means, std), float), means
+        crn = np.random.SeedSequence([self.config.seed, int(seed) & 0xFFFFFFFF, 1])
+        space, n_mc = problem.action_space, self.config.cache_samples
+        return tk.coupled_rows(self.simulator, space, means[:, None], [std], n_mc, crn)[:, 0], means
+
+    def solve_from_scratch(self, problem: Problem, reward, seed: int):
+        """``(params, T_π, solved)`` of ``π_R``: the policy behind ``Q_TRPO(R)`` (host side).
+
+        A cold solve for ``reward`` with the chain's ``seed`` (see the class docstring), and
+        its ``T_π``; memoised per ``(problem, reward, seed)`` — ``solved`` is false when the
+        memo answered. A deterministic function of its arguments.
+        """
+        r = np.asarray(reward)
+        key = (id(problem), int(seed), r.dtype.str, r.tobytes())
+        memo, size = self._memo, self.config.memo_size
+        hit = memo.get(key)
+        if hit is not None and hit[0] is problem:
+            memo.move_to_end(key)
+            return hit[1], hit[2], False
+        result = self.solve(problem, np.asarray(r, float), seed=int(seed))
+        t_pi, _ = self._policy_rows(problem, result.params, seed)
+        if size:
+            memo[key] = (problem, result.params, t_pi)  # the problem held: its id stays unique
+            while len(memo) > size:
+                memo.popitem(last=False)
+        return result.params, t_pi, True
+
+    def q_function(self, problem: Problem, reward, *, seed: int) -> np.ndarray:
+        """``Q_TRPO(R)`` of the class docstring, shape (S, K), float64 (host side, eager)."""
+        return self._q_and_solved(problem, reward, seed)[0]
+
+    def _q_and_solved(self, problem, reward, seed):
+        r = np.asarray(reward, float)
+        _, t_pi, solved = self.solve_from_scratch(problem, reward, seed)
+        v = _solve(np.eye(problem.num_states) - problem.gamma * t_pi, r)
+        future = np.einsum("skt,t->sk", np.asarray(problem.transition, float), v)
+        return r[:, None] + problem.gamma * future, solved
+
+    def q_callback(self, problem: Problem, reward, seed):
+        """``(Q_TRPO(R) (S, K), solved)`` from inside a jitted function (``pure_callback``).
+
+        ``solved`` (() bool) says whether the host ran a TRPO solve (false: the memo had
+        ``R``). ``seed`` is the chain's seed, an int32 scalar.
+        """
+        S, K = problem.num_states, problem.num_actions
+        dtype = jnp.asarray(reward).dtype
+
+        def host(r, sd):
+            q, solved = self._q_and_solved(problem, r, int(sd))
+            return np.asarray(q, dtype), np.asarray(solved)
+
+        shapes = (jax.ShapeDtypeStruct((S, K), dtype), jax.ShapeDtypeStruct((), jnp.bool_))
+        return jax.pure_callback(host, shapes, reward, seed, vmap_method="sequential")
+
+    def seed_from_key(self, rng_key):
+        """The chain's seed (() int32) drawn from a JAX key."""
+        return jax.random.randint(rng_key, (), 0, np.iinfo(np.int32).max)
+
     def resolve_on_host(self, problem: Problem, warm: bool, params, reward, seed: int,
                         targets=None):  # fmt: skip
         """What the kernel's host callback runs (numpy in, numpy out; deterministic in ``seed``).
 
-        A TRPO solve (warm-started from ``params`` if ``warm``, after the improvement step
-        towards ``targets`` if given), then the new policy's Monte Carlo ``T_π``,
-        ``(I − γT_π)⁻¹`` and the random-walk candidates' rows, drawn with common random
-        numbers. Returns ``(params, T_π, inverse, walk_start, walk_index, walk_prob,
-        truncated_mass, num_accepted)`` in the problem's dtype (indices int32).
+        ``warm`` false: the policy ``π_R`` of :meth:`solve_from_scratch`. ``warm`` true
+        (``resolve="warm"``): a TRPO solve warm-started from ``params``, after the
+        improvement step towards ``targets`` if given. Then the policy's ``T_π``, ``(I −
+        γT_π)⁻¹`` and — for ``resolve="warm"`` — the random-walk candidates' rows, drawn with
+        common random numbers (with ``resolve="scratch"`` the walk is not used and its rows
+        are placeholders). Returns ``(params, T_π, inverse, walk_start, walk_index,
+        walk_prob, truncated_mass, num_accepted, solved)`` in the problem's dtype (indices
+        int32).
         """
         cfg, S, sim = self.config, problem.num_states, self.simulator
         dtype = np.dtype(problem.transition.dtype)
-        warm_params = np.asarray(params, float) if warm else None
-        targets = np.asarray(targets, float) if warm and targets is not None else None
-        result = self.solve(
-            problem, np.asarray(reward, float), seed=int(seed), params=warm_params, targets=targets
-        )
-        crn = np.random.SeedSequence([cfg.seed, int(seed) & 0xFFFFFFFF, 1])
-        means, std = tk.policy_means(problem, result.params, cfg)
-        space, n_mc, r = problem.action_space, cfg.cache_samples, tk.walk_reach(cfg.walk_steps)
-        t_pi = tk.coupled_rows(sim, space, means[:, None], [std], n_mc, crn)[:, 0]
-        start = space.wrap(means)  # the walks start from the mean's point on the space
-        sites = start[:, None] + cfg.walk_step_size * np.arange(-r, r + 1)[None, :]
-        sigmas = np.full(2 * r + 1, problem.sigma)
-        index, prob, cut = tk.coupled_rows(
-            sim, space, sites, sigmas, n_mc, crn, tk.walk_width(problem)
-        )
+        C, B = cfg.walk_width, tk.walk_width(problem)
+        if warm:
+            targets = None if targets is None else np.asarray(targets, float)
+            result = self.solve(problem, np.asarray(reward, float), seed=int(seed),
+                                params=np.asarray(params, float), targets=targets)  # fmt: skip
+            new_params, accepted, solved = result.params, result.num_accepted, True
+            t_pi, means = self._policy_rows(problem, new_params, seed)
+        else:
+            new_params, t_pi, solved = self.solve_from_scratch(problem, reward, int(seed))
+            means, _ = tk.policy_means(problem, new_params, cfg)
+            accepted = 0
+        start = problem.action_space.wrap(means)  # the walks start from the mean's point
+        if cfg.resolve == "warm":
+            crn = np.random.SeedSequence([cfg.seed, int(seed) & 0xFFFFFFFF, 1])
+            r = tk.walk_reach(cfg.walk_steps)
+            sites = start[:, None] + cfg.walk_step_size * np.arange(-r, r + 1)[None, :]
+            sigmas = np.full(2 * r + 1, problem.sigma)
+            index, prob, cut = tk.coupled_rows(
+                sim, problem.action_space, sites, sigmas, cfg.cache_samples, crn, B
+            )
+        else:
+            index, prob, cut = np.zeros((S, C, B)), np.zeros((S, C, B)), 0.0
+            prob[..., 0] = 1.0
         with _single_thread():
             inverse = torch.linalg.inv(torch.tensor(np.eye(S) - problem.gamma * t_pi)).numpy()
-        arrays = (result.params, t_pi, inverse, start, index, prob, cut, result.num_accepted)
-        kinds = (dtype,) * 4 + (np.int32,) + (dtype,) * 2 + (np.int32,)
+        arrays = (new_params, t_pi, inverse, start, index, prob, cut, accepted, solved)
+        kinds = (dtype,) * 4 + (np.int32,) + (dtype,) * 2 + (np.int32, np.bool_)
         return tuple(np.asarray(a, k) for a, k in zip(arrays, kinds))
 
     def _resolve(self, problem, params, reward, seed, *, warm: bool, targets=None):
@@ -376,6 +509,7 @@ class TRPOSolver:
             ((S, C, B), dtype),
             ((), dtype),
             ((), jnp.int32),
+            ((), jnp.bool_),
         ]
         shapes = tuple(jax.ShapeDtypeStruct(shape, kind) for shape, kind in kinds)  # fmt: skip
         host = functools.partial(self.resolve_on_host, problem, warm)
@@ -386,9 +520,9 @@ class TRPOSolver:
                 host, shapes, params, reward, seed, targets, vmap_method="sequential"
             )
         state = tk.assemble_state(
-            problem, reward, out[:-1], baseline=self.config.staleness_baseline
+            problem, reward, out[:7], baseline=self.config.staleness_baseline, seed=seed
         )
-        return state, out[-1]
+        return state, out[7], out[8]
 
     # ------------------------------------------------------------------ protocol
     def _check_problem(self, problem):
@@ -400,13 +534,13 @@ class TRPOSolver:
         tk.check_walk(problem, self.config)
 
     def init(self, problem: Problem, reward, rng_key) -> TRPOPolicyState:
-        """Cold TRPO solve for ``reward`` (``config.cold_iterations``), seeded from ``rng_key``."""
+        """Solve for ``reward`` from scratch; the chain's seed is drawn from ``rng_key``."""
         self._check_problem(problem)
         if rng_key is None:
             raise TypeError("TRPOSolver.init needs a JAX PRNG key (rng_key=jax.random.key(0))")
         reward = jnp.asarray(reward, problem.transition.dtype)
         n_params = tk.num_parameters(tk.policy_inputs(problem).shape[1], self.config.hidden_sizes)
-        seed = jax.random.randint(rng_key, (), 0, np.iinfo(np.int32).max)
+        seed = self.seed_from_key(rng_key)
         params = jnp.zeros((n_params,), reward.dtype)
         return self._resolve(problem, params, reward, seed, warm=False)[0]
 
@@ -415,34 +549,34 @@ class TRPOSolver:
         return reward[:, None] + state.future
 
     def propose(self, problem: Problem, state: TRPOPolicyState, reward, j, delta, rng_key):
-        """Update the cache for ``reward`` = old + ``delta·e_j``; warm re-solve if stale.
+        """The state and ``Q`` for ``reward`` = old + ``delta·e_j``.
 
+        ``resolve="scratch"``: ``π_R̃`` from scratch with the chain's seed (memoised), so ``Q
+        = Q_TRPO(R̃)``; ``SolveInfo.solver_called`` says whether the host ran a solve.
+        ``resolve="warm"``: rank-1 update, and a warm re-solve if the policy is stale.
         Returns ``(new_state, Q (S, K), SolveInfo)``; ``SolveInfo.num_switches`` counts the
-        TRPO updates the re-solve accepted.
+        TRPO updates a warm re-solve accepted.
         """
         self._check_problem(problem)
+        cfg = self.config
+        if cfg.resolve == "scratch":
+            st, n, solved = self._resolve(problem, state.params, reward, state.seed, warm=False)
+            return st, self.q_values(problem, st, reward), SolveInfo(solved, n)
         k_walk, k_seed = jax.random.split(rng_key)
         st = tk.rank_one_update(problem, state, j, delta)
-        stale = (
-            tk.staleness_gap(problem, st, reward, k_walk, self.config) > self.config.staleness_tol
-        )
-        seed = jax.random.randint(k_seed, (), 0, np.iinfo(np.int32).max)
-        cfg = self.config
+        stale = tk.staleness_gap(problem, st, reward, k_walk, cfg) > cfg.staleness_tol
+        seed = self.seed_from_key(k_seed)
 
         def resolve(s):
             targets = None
             if cfg.warm_improvement:
                 targets = tk.improvement_targets(problem, s, reward, cfg)
-            return self._resolve(problem, s.params, reward, seed, warm=True, targets=targets)
+            out = self._resolve(problem, s.params, reward, seed, warm=True, targets=targets)
+            return out[0]._replace(seed=s.seed), out[1]
 
-        st, n = lax.cond(
-            stale,
-            resolve,
-            lambda s: (s, jnp.zeros((), jnp.int32)),
-            st,
-        )
+        st, n = lax.cond(stale, resolve, lambda s: (s, jnp.zeros((), jnp.int32)), st)
         st = lax.cond(
-            st.since_refresh >= self.config.refresh_every,
+            st.since_refresh >= cfg.refresh_every,
             lambda s: tk.refresh_values(problem, s, reward),
             lambda s: s,
             st,

@@ -1,7 +1,9 @@
-"""The torch-free half of the TRPO solver: configuration, policy maths, Monte Carlo, kernel.
+"""The torch-free half of the TRPO solver: policy maths, Monte Carlo, kernel arithmetic.
 
 Everything here is numpy or JAX, so it serves an ILE, a plot or the kernel's jitted
-arithmetic without importing torch; :mod:`birl.inference.trpo` holds the optimiser.
+arithmetic without importing torch; :mod:`birl.inference.trpo_config` holds the settings
+(re-exported here), :mod:`birl.inference.trpo_optim` the optimiser and
+:mod:`birl.inference.trpo` the solver.
 
 **Policy.** A Gaussian on the *normalised* action ``u``: ``u ~ N(f_θ(x̂_s), exp(ℓ)²)``,
 ``a = wrap(c + w·u)``, with ``f_θ`` an MLP of the standardised features ``x̂_s`` (one-hot
@@ -12,23 +14,27 @@ is unconstrained and the environment takes the angle modulo ``2π``; on an inter
 Ratios and KL divergences use this density of the drawn ``u``. The flat ``θ`` holds, per
 layer, ``W`` (out × in, row-major) then ``b``, and finally ``ℓ`` (:func:`mlp_forward`).
 
-**Kernel state** (:class:`TRPOPolicyState`, DESIGN §3): ``θ``, the Monte Carlo ``T_π``,
+**Kernel state** (:class:`TRPOPolicyState`, DESIGN §3): ``θ``, the policy's ``T_π``,
 ``M = (I − γT_π)⁻¹``, ``V^π = M R``, ``γ T V`` over the lifted MDP's ``K`` candidates and the
 rows of the random-walk candidates ``N(mean_s + h·o, σ²)``, ``|o| ≤ r`` (:func:`walk_reach`),
 around the policy's mean — all estimated once per solved policy (thesis Alg. 7/8: sample,
 simulate, count) and cached as padded successor lists. The policy's row and the candidates'
 rows are drawn with common random numbers (:func:`coupled_rows`), so their differences carry
-little Monte Carlo noise. A proposal ``R̃ = R + δ e_j`` then costs O(S·(K + C)·B):
+little Monte Carlo noise. With ``resolve="scratch"`` (default) every proposal is scored by a
+solve from scratch on the host (:class:`birl.inference.trpo.TRPOSolver`) and the walk's
+rows are not drawn. With ``resolve="warm"`` a proposal ``R̃ = R + δ e_j`` costs
+O(S·(K + C)·B):
 
 1. ``V ← V + δ M e_j`` and the futures ``+ γ T (δ M e_j)`` (:func:`rank_one_update`);
 2. one random walk per state from the policy's mean (``random_walk_candidates``); every
    candidate's ``Q^π(s, Δ; R̃) = R̃(s) + γ T[s, Δ]·V`` is compared with
-   ``Q^π(s, π(s); R̃) = R̃(s) + γ T_π[s]·V = V(s)`` (:func:`staleness_gap`). A TRPO policy is
-   never exactly optimal, so a candidate's lead is counted from its lead when the policy
-   was solved (``staleness_baseline``); a gain beyond ``staleness_tol`` makes it stale;
+   ``Q^π(s, π(s); R̃) = R̃(s) + γ T_π[s]·V = V(s)`` (:func:`staleness_gap`); a gain beyond
+   ``staleness_tol`` makes it stale (``staleness_baseline=True`` counts the gain from the
+   candidate's lead when the policy was solved instead);
 3. if stale, a warm re-solve from ``θ`` on the host (``jax.pure_callback``: all it needs
    travels in the state): the greedy policy-improvement step over the cached candidates
-   (:func:`improvement_targets`, a Gauss–Newton fit on the host), then TRPO
+   (:func:`improvement_targets`: the stale states' means only, a Gauss–Newton fit on the
+   host), then TRPO
    iterations; the state is rebuilt (:func:`assemble_state`).
 
 The likelihood gets ``Q(s, k) = R(s) + γ T[s, k]·V^π`` over the lifted MDP's candidates.
@@ -38,20 +44,29 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from birl.inference.random_walk import expected_range, random_walk_candidates
+from birl.inference.random_walk import random_walk_candidates
+from birl.inference.trpo_config import (
+    ACTIVATIONS,
+    ADVANTAGES,
+    INIT_POLICIES,
+    RESOLVES,
+    TRPOConfig,
+    _is_int,
+    walk_reach,
+)
 from birl.models.problem import ActionSpace, Problem
 
 __all__ = [
     "ACTIVATIONS",
     "ADVANTAGES",
     "INIT_POLICIES",
+    "RESOLVES",
     "TRPOConfig",
     "TRPOPolicyState",
     "action_scale",
@@ -78,166 +93,7 @@ __all__ = [
     "walk_width",
 ]
 
-ACTIVATIONS = ("tanh", "relu")
-ADVANTAGES = ("model", "critic")
-INIT_POLICIES = ("lifted", "random")
 _MAX_CHUNK = 1 << 20  # simulator samples per vectorised call
-
-
-def _is_int(v) -> bool:
-    return isinstance(v, int | np.integer) and not isinstance(v, bool)
-
-
-_CHOICES = {"activation": ACTIVATIONS, "init_policy": INIT_POLICIES, "advantage": ADVANTAGES}
-_INTEGERS = dict.fromkeys(
-    ("init_fit_iterations", "improve_fit_iterations", "cg_iters", "max_backtracks",
-     "batch_size", "horizon",
-     "critic_iterations", "walk_steps", "policy_samples", "cache_samples", "refresh_every"),
-    1,
-) | {"cold_iterations": 0, "warm_iterations": 0, "seed": 0}  # fmt: skip
-_NUMBERS = {  # name: (low, high, brackets)
-    "init_log_std": (-10.0, 5.0, "[]"),
-    "max_kl": (0.0, math.inf, "()"),
-    "cg_damping": (0.0, math.inf, "[)"),
-    "backtrack_ratio": (0.0, 1.0, "()"),
-    "gae_lambda": (0.0, 1.0, "[]"),
-    "discount": (0.0, 1.0, "[)"),
-    "staleness_tol": (0.0, math.inf, "[)"),
-    "warm_tol": (0.0, math.inf, "[)"),
-    "walk_step_size": (0.0, math.inf, "()"),
-}
-
-
-@dataclass(frozen=True, kw_only=True)
-class TRPOConfig:
-    """Settings of :class:`birl.inference.trpo.TRPOSolver` (defaults as in rllab/garage).
-
-    Examples
-    --------
-    >>> TRPOConfig(max_kl=0.02).cg_iters
-    10
-    >>> TRPOConfig(advantage="bootstrap")
-    Traceback (most recent call last):
-    ...
-    ValueError: advantage must be one of ('model', 'critic'); got 'bootstrap'
-    """
-
-    hidden_sizes: tuple[int, ...] = (32, 32)
-    """Widths of the policy MLP's hidden layers."""
-    activation: str = "tanh"
-    """Hidden-layer non-linearity: ``"tanh"`` or ``"relu"``."""
-    init_policy: str = "lifted"
-    """Cold start: ``"lifted"`` fits the mean to the lifted MDP's optimal candidate means
-    (behaviour cloning) before the TRPO iterations; ``"random"`` starts from the middle of the
-    action interval."""
-    init_log_std: float | None = None
-    """Initial log standard deviation ``ℓ`` of the normalised action ``u``; ``None``: the
-    lifted candidates' ``σ`` with ``init_policy="lifted"``, ``0`` (std 1, as garage) with
-    ``"random"``."""
-    init_fit_iterations: int = 200
-    """L-BFGS iterations of the ``"lifted"`` behaviour-cloning fit."""
-    max_kl: float = 0.01
-    """Trust region: bound on the mean KL(π_old ‖ π_new) over the batch's states."""
-    cg_iters: int = 10
-    """Conjugate-gradient iterations for the natural-gradient direction."""
-    cg_damping: float = 0.1
-    """Damping ``λ`` of the Fisher-vector product ``(F + λI) v``."""
-    backtrack_ratio: float = 0.8
-    """Shrink factor of the backtracking line search."""
-    max_backtracks: int = 15
-    """Line-search steps before an update is rejected (the policy then stays)."""
-    gae_lambda: float = 0.97
-    """GAE(λ) parameter of the advantage estimate."""
-    discount: float | None = None
-    """Discount of the rollouts' returns; ``None`` uses ``problem.gamma``."""
-    batch_size: int = 5000
-    """Simulator steps per TRPO iteration (``batch_size // horizon`` parallel rollouts)."""
-    horizon: int = 20
-    """Steps per rollout, from a uniformly drawn start state."""
-    cold_iterations: int = 100
-    """TRPO iterations of a solve from freshly initialised parameters."""
-    warm_iterations: int = 10
-    """TRPO iterations (at most, see ``warm_tol``) of a re-solve warm-started from the cached
-    policy."""
-    warm_tol: float | None = 0.01
-    """Early stop of a warm re-solve: once an iteration raises the mean over states of
-    ``V^π`` (the objective from TRPO's uniform start states) by less than ``warm_tol``, the
-    re-solve stops and keeps the better of the last two iterates. In a warm re-solve every
-    iteration's ``T_π`` replays one random stream (common random numbers), so the gain is
-    measured without the independent Monte Carlo noise of two estimates (±0.1 at 400 samples
-    per state on the thesis Object-World, ten times the gains). ``None``: always
-    ``warm_iterations``; only with ``advantage="model"``."""
-    warm_improvement: bool = True
-    """Begin a warm re-solve with a policy-improvement step: at every state where a
-    candidate (lifted or random-walk) beats the cached policy by more than ``staleness_tol``
-    under the proposed reward — ``Q^π`` from the kernel's cache — the policy's mean is moved
-    to the best candidate's mean by a minimum-norm Gauss–Newton fit from ``θ`` that holds the
-    other states' means; the TRPO iterations then refine it. ``False``: TRPO iterations only
-    (a policy drifts far from optimal when the optimal action of a state jumps, which local
-    trust-region steps are slow to follow)."""
-    improve_fit_iterations: int = 5
-    """Gauss–Newton iterations (at most) of the improvement step's fit of the mean."""
-    advantage: str = "model"
-    """``"model"``: TD errors of the exact tabular ``V^π`` of the lifted MDP; ``"critic"``: a
-    learned value MLP fitted by regression."""
-    critic_iterations: int = 20
-    """L-BFGS iterations of each critic fit (``advantage="critic"``)."""
-    staleness_tol: float = 0.05
-    """A candidate beating the policy by more than this makes it stale (DESIGN §3.6)."""
-    staleness_baseline: bool = True
-    """Count a candidate's lead over the policy from its lead when the policy was solved, so
-    the solver's residual suboptimality (and the frozen Monte Carlo noise of the cached rows)
-    does not make every proposal stale; ``False``: the plain rule ``Q^π(s, Δ) − V^π(s) > tol``."""
-    walk_steps: int = 10
-    """``n``: steps of the per-state random walk of candidate means (DESIGN §5)."""
-    walk_step_size: float = 0.1
-    """``h``: lattice step of the random walk, in action units (radians for an angle)."""
-    policy_samples: int = 400
-    """Monte Carlo samples per state for the Gaussian policy's ``T_π``."""
-    cache_samples: int = 200
-    """Monte Carlo samples per (state, distribution) of the kernel's cached rows: the
-    policy's ``T_π`` and the random-walk candidates', drawn with common random numbers."""
-    refresh_every: int = 1000
-    """Rank-1 value updates between recomputations ``V = (I − γT_π)⁻¹ R`` from scratch."""
-    seed: int = 0
-    """Mixed into every seed the solver derives from a JAX key (independent solvers)."""
-
-    def __post_init__(self):
-        hs = self.hidden_sizes
-        if not (isinstance(hs, tuple) and all(_is_int(h) and h >= 1 for h in hs)):
-            raise ValueError(
-                f"hidden_sizes must be a tuple of positive integers, e.g. (32, 32); got {hs!r}"
-            )
-        for name, choices in _CHOICES.items():
-            if getattr(self, name) not in choices:
-                raise ValueError(f"{name} must be one of {choices}; got {getattr(self, name)!r}")
-        for name, low in _INTEGERS.items():
-            v = getattr(self, name)
-            if not (_is_int(v) and v >= low):
-                raise ValueError(f"{name} must be an integer >= {low}; got {v!r}")
-        for name, (lo, hi, brackets) in _NUMBERS.items():
-            v = getattr(self, name)
-            if v is None and name in ("init_log_std", "discount", "warm_tol"):
-                continue
-            ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-            ok = ok and (v >= lo if brackets[0] == "[" else v > lo)
-            if not (ok and (v <= hi if brackets[1] == "]" else v < hi)):
-                raise ValueError(
-                    f"{name} must be a number in {brackets[0]}{lo}, {hi}{brackets[1]}; got {v!r}"
-                )
-        for name in ("staleness_baseline", "warm_improvement"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be a bool; got {getattr(self, name)!r}")
-        if self.batch_size < self.horizon:
-            raise ValueError(
-                f"batch_size must be at least one rollout of horizon {self.horizon} steps; "
-                f"got batch_size={self.batch_size}"
-            )
-
-    @property
-    def walk_width(self) -> int:
-        """``C = 2·walk_reach(n) + 1``: the lattice sites a walk can visit around its start."""
-        return 2 * walk_reach(self.walk_steps) + 1
 
 
 class TRPOPolicyState(NamedTuple):
@@ -274,6 +130,9 @@ class TRPOPolicyState(NamedTuple):
     """() — largest probability mass dropped from a candidate row to fit ``B`` successors."""
     since_refresh: jax.Array
     """() int32 — rank-1 updates since ``value`` was last computed from scratch."""
+    seed: jax.Array
+    """() int32 — the chain's seed, drawn once from the key given to ``init``: with
+    ``resolve="scratch"`` every solve of the chain uses its random numbers."""
 
 
 # ---------------------------------------------------------------------------- policy maths
@@ -528,16 +387,6 @@ def sparse_expect(index, prob, v):
     return jnp.sum(prob * v[index], axis=-1)
 
 
-def walk_reach(n: int) -> int:
-    """Largest lattice offset ``r`` a walk of :func:`random_walk_candidates` can return.
-
-    The walk stops when its range first reaches ``⌈sqrt(8n/π)⌉`` sites (or after ``n``
-    steps), and the range grows by at most one site per step, so every visited offset ``o``
-    has ``|o| ≤ ⌈sqrt(8n/π)⌉ − 1``.
-    """
-    return min(int(n), math.ceil(expected_range(int(n))) - 1)
-
-
 def walk_columns(means, start, space: ActionSpace, step: float, reach: int):
     """Cache column ``o + r`` of each random-walk mean ``start + h·o``, ``r = reach`` (JAX).
 
@@ -579,12 +428,13 @@ def _values(problem: Problem, reward, inverse, walk_index, walk_prob):
     return value, future, gamma * sparse_expect(walk_index, walk_prob, value)
 
 
-def assemble_state(problem: Problem, reward, host, *, baseline: bool) -> TRPOPolicyState:
+def assemble_state(problem: Problem, reward, host, *, baseline: bool, seed) -> TRPOPolicyState:
     """The kernel state of a freshly solved policy (JAX).
 
     ``host = (params, policy_transition, inverse, walk_start, walk_index, walk_prob,
     truncated_mass)`` as the host callback returns them; ``V = M R``, the futures, and the
-    leads ``max(Q^π − V^π, 0)`` (zeros when ``baseline`` is false) follow.
+    leads ``max(Q^π − V^π, 0)`` (zeros when ``baseline`` is false) follow; ``seed`` is the
+    chain's seed (kept in the state).
     """
     params, t_pi, inverse, start, index, prob, truncated = host
     value, future, walk_future = _values(problem, reward, inverse, index, prob)
@@ -594,7 +444,7 @@ def assemble_state(problem: Problem, reward, host, *, baseline: bool) -> TRPOPol
         lead, walk_lead = jnp.zeros_like(lead), jnp.zeros_like(walk_lead)
     return TRPOPolicyState(
         params, value, inverse, t_pi, future, start, index, prob, walk_future, lead, walk_lead,
-        truncated, jnp.zeros((), jnp.int32),
+        truncated, jnp.zeros((), jnp.int32), jnp.asarray(seed, jnp.int32),
     )  # fmt: skip
 
 
@@ -626,13 +476,16 @@ def improvement_targets(problem: Problem, state: TRPOPolicyState, reward, config
     """Greedy policy improvement over the cached candidates: target mean per state (JAX).
 
     For each state the candidate — lifted (``problem.means``) or random-walk site
-    (``walk_start + h·o``, ``|o| ≤ r``) — of largest ``Q^π(s, Δ; R̃) − V^π(s)`` (the plain
-    advantage, no lead baseline); where it exceeds ``config.staleness_tol`` its mean is the
-    target, elsewhere NaN (keep the policy's mean). Shape (S,), on the action space.
+    (``walk_start + h·o``, ``|o| ≤ r``) — of largest gap ``Q^π(s, Δ; R̃) − V^π(s) − lead(s, Δ)``,
+    the quantity of :func:`staleness_gap`; where it exceeds ``config.staleness_tol`` (a stale
+    state) its mean is the target, elsewhere NaN: only the stale states' means move. Shape
+    (S,), on the action space.
     """
     r, h, space = walk_reach(config.walk_steps), config.walk_step_size, problem.action_space
     base = (reward - state.value)[:, None]
-    adv = jnp.concatenate([state.future + base, state.walk_future + base], axis=1)
+    adv = jnp.concatenate(
+        [state.future - state.lead + base, state.walk_future - state.walk_lead + base], axis=1
+    )
     offsets = h * jnp.arange(-r, r + 1, dtype=state.walk_start.dtype)
     walk_means = space.wrap(state.walk_start[:, None] + offsets[None, :])
     lifted = jnp.asarray(problem.means, walk_means.dtype)

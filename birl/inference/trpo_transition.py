@@ -1,0 +1,101 @@
+"""The Gaussian policy's transition ``T_π`` in closed form, where the domain gives one.
+
+A Gaussian policy ``a = wrap(mean_s + std·ε)`` of the thesis Object-World (DESIGN §6.1) moves
+to neighbour ``j`` with the sector probability
+
+    P_j(s) = move_prob · P(φ ∈ sector j | φ ~ wrapped N(mean_s, std²))
+             + (1 − move_prob) · |sector j| / 2π,
+    T_π[s, s'] = Σ_j P_j(s) · 1[s' = clamp(s + d_j)],
+
+the same integral as the world's exact lifted tensor, with the policy's mean and std in
+place of a candidate's (:func:`birl.domains.objectworld_thesis.sector_probabilities`). With
+it ``V^π = (I − γT_π)⁻¹ R`` carries no Monte Carlo noise at all, and the TRPO likelihood is a
+function of the reward without any random numbers in ``T_π``.
+
+:func:`closed_form_policy_transition` recognises the thesis world's simulator (its bound
+method ``world.simulator``/``world.step`` or ``functools.partial(simulate, config)``) and
+returns ``None`` for any other, where the solver falls back to the common-random-number
+Monte Carlo estimate. numpy only; the domain module is imported only when its simulator is
+handed in.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import numpy as np
+
+__all__ = ["PolicyTransition", "closed_form_policy_transition", "thesis_policy_transition"]
+
+#: ``(means (S,) in action units, std) -> T_π (S, S)``.
+PolicyTransition = Callable[[np.ndarray, float], np.ndarray]
+
+_THESIS_MODULE = "birl.domains.objectworld_thesis"
+
+
+def thesis_policy_transition(config) -> PolicyTransition:
+    """Closed-form ``T_π`` of a Gaussian policy on a thesis Object-World of ``config``.
+
+    Parameters
+    ----------
+    config : ThesisConfig
+        Read for ``n``, ``move_prob`` and ``move_rule``.
+
+    Returns
+    -------
+    callable ``(means (S,), std) -> (S, S)``; rows sum to 1.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from birl.domains.objectworld_thesis import ThesisConfig
+    >>> cfg = ThesisConfig(n=2, num_colour1=1, num_colour2=0, num_trajectories=1,
+    ...                    move_prob=1.0)
+    >>> t = thesis_policy_transition(cfg)(np.zeros(4), 1e-3)  # due east, no slip
+    >>> t.argmax(1).tolist()  # cells (0,0)→(1,0), (1,0) stays, (0,1)→(1,1), (1,1) stays
+    [1, 1, 3, 3]
+    """
+    from birl.domains.objectworld_thesis import DIRECTIONS, sector_probabilities
+
+    n, move_prob, move_rule = int(config.n), float(config.move_prob), config.move_rule
+    states = np.arange(n * n)
+    x, y = states % n, states // n
+    # successor of each state along each of the 8 directions, clamped to the grid
+    succ = np.stack(
+        [np.clip(y + dy, 0, n - 1) * n + np.clip(x + dx, 0, n - 1) for dx, dy in DIRECTIONS],
+        axis=1,
+    )
+    flat = (states[:, None] * (n * n) + succ).reshape(-1)
+
+    def transition(means, std) -> np.ndarray:
+        means = np.asarray(means, dtype=float)
+        if means.shape != (n * n,):
+            raise ValueError(f"means must have shape ({n * n},); got {means.shape}")
+        p = sector_probabilities(means, float(std), move_prob=move_prob, move_rule=move_rule)
+        return np.bincount(flat, weights=p.reshape(-1), minlength=(n * n) ** 2).reshape(
+            n * n, n * n
+        )
+
+    return transition
+
+
+def closed_form_policy_transition(simulator) -> PolicyTransition | None:
+    """The closed-form ``T_π`` of a recognised simulator, else ``None``.
+
+    Recognised: the thesis Object-World's ``world.simulator`` (or ``world.step``) and
+    ``functools.partial(objectworld_thesis.simulate, config)``.
+    """
+    owner = getattr(simulator, "__self__", None)
+    if owner is not None and type(owner).__module__ == _THESIS_MODULE:
+        config = getattr(owner, "config", None)
+        return None if config is None else thesis_policy_transition(config)
+    if isinstance(simulator, functools.partial) and not simulator.keywords:
+        func = simulator.func
+        if (
+            getattr(func, "__module__", None) == _THESIS_MODULE
+            and getattr(func, "__name__", None) == "simulate"
+            and len(simulator.args) == 1
+        ):
+            return thesis_policy_transition(simulator.args[0])
+    return None

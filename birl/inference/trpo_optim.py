@@ -80,8 +80,6 @@ class TRPODivergenceError(RuntimeError):
     """TRPO produced non-finite numbers or left its trust region: the policy is unusable."""
 
 
-
-
 def _activation(config: TRPOConfig):
     return torch.tanh if config.activation == "tanh" else torch.relu
 
@@ -425,5 +423,3 @@ class _Critic:
         opt.step(closure)
         if torch.all(torch.isfinite(phi)):
             self.phi = phi.detach()
-
-

@@ -1,4 +1,5 @@
-"""Reports: ILE/EVD metrics, ArviZ conversion and diagnostics, figures, tables, HTML pages.
+"""Reports: ILE/EVD metrics, ArviZ conversion and diagnostics, posterior summaries (HDI, per-state
+R-hat/ESS), figures, tables, HTML pages (one Jinja2 template, ``birl/reports/templates``).
 
 Importing this package needs neither torch nor ``birl.domains``; ArviZ is imported when a
 conversion or diagnostic first needs it, and figures use ``matplotlib.figure.Figure``
@@ -14,14 +15,28 @@ from birl.reports.arviz_io import (
     save_netcdf,
     to_inference_data,
 )
-from birl.reports.diagnostics import DIAGNOSTIC_COLUMNS, diagnostics_table, run_diagnostics
+from birl.reports.diagnostics import (
+    DIAGNOSTIC_COLUMNS,
+    DiagnosticsTable,
+    diagnostics_table,
+    run_diagnostics,
+)
 from birl.reports.figures import (
     object_rows,
     reward_map_figure,
     trace_plot,
     world_reward_map_figure,
 )
-from birl.reports.html import FigureBlock, Paragraph, Section, TableBlock, write_html_report
+from birl.reports.html import (
+    COLUMN_LABELS,
+    FigureBlock,
+    Paragraph,
+    Section,
+    TableBlock,
+    column_label,
+    convergence_banner,
+    write_html_report,
+)
 from birl.reports.metrics import (
     Trajectory,
     evd,
@@ -31,6 +46,13 @@ from birl.reports.metrics import (
     optimal_policy,
     policy_trajectory,
     policy_value,
+)
+from birl.reports.posterior import (
+    hdi_columns,
+    state_summary,
+    state_table_blocks,
+    uncertainty_map_figure,
+    worst_states,
 )
 from birl.reports.tables import (
     format_ile_table,
@@ -43,7 +65,9 @@ from birl.reports.tables import (
 )
 
 __all__ = [
+    "COLUMN_LABELS",
     "DIAGNOSTIC_COLUMNS",
+    "DiagnosticsTable",
     "SAMPLE_STATS_NAMES",
     "FigureBlock",
     "Paragraph",
@@ -51,10 +75,13 @@ __all__ = [
     "TableBlock",
     "Trajectory",
     "arviz_major_version",
+    "column_label",
+    "convergence_banner",
     "diagnostics_table",
     "evd",
     "format_ile_table",
     "get_group",
+    "hdi_columns",
     "ile",
     "ile_of_policy",
     "ile_summary",
@@ -70,11 +97,15 @@ __all__ = [
     "reward_map_figure",
     "run_diagnostics",
     "save_netcdf",
+    "state_summary",
+    "state_table_blocks",
     "to_csv",
     "to_inference_data",
     "to_latex",
     "to_markdown",
     "trace_plot",
+    "uncertainty_map_figure",
     "world_reward_map_figure",
+    "worst_states",
     "write_html_report",
 ]

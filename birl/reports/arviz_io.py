@@ -1,4 +1,4 @@
-"""ArviZ conversion of PolicyWalk runs, and NetCDF storage — DESIGN §8.
+"""ArviZ conversion of PolicyWalk runs, and NetCDF storage.
 
 A finished ``numpyro.infer.MCMC`` run of :class:`birl.inference.PolicyWalk` becomes an ArviZ
 object with
@@ -80,6 +80,18 @@ class _ArviZ:
 
     def ess(self, dataset: xr.Dataset, method: str) -> xr.Dataset:
         return self.module.ess(dataset, method=method)
+
+    def hdi(self, dataset: xr.Dataset, prob: float) -> tuple[xr.Dataset, xr.Dataset]:
+        """Lower and upper bounds of the highest-density interval of probability ``prob``.
+
+        ArviZ 0.x calls the argument ``hdi_prob`` and the bound dimension ``hdi``
+        (``lower``/``higher``); ArviZ 1.x ``prob`` and ``ci_bound`` (``lower``/``upper``).
+        """
+        if self.major >= 1:
+            bounds, dim = self.module.hdi(dataset, prob=prob), "ci_bound"
+        else:
+            bounds, dim = self.module.hdi(dataset, hdi_prob=prob), "hdi"
+        return bounds.isel({dim: 0}, drop=True), bounds.isel({dim: -1}, drop=True)
 
 
 def _arviz() -> _ArviZ:

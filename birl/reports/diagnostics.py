@@ -1,4 +1,4 @@
-"""MCMC diagnostics of PolicyWalk runs: R-hat, ESS, acceptance and solver calls — DESIGN §8.
+"""MCMC diagnostics of PolicyWalk runs: R-hat, ESS, acceptance and solver calls.
 
 R-hat is ArviZ's rank-normalised split R-hat and the effective sample sizes are its bulk and
 tail ESS (Vehtari et al. 2021), computed per state of the reward and summarised over the
@@ -17,7 +17,7 @@ import xarray as xr
 
 from birl.reports.arviz_io import _arviz, _is_mcmc, get_group, to_inference_data
 
-__all__ = ["DIAGNOSTIC_COLUMNS", "diagnostics_table", "run_diagnostics"]
+__all__ = ["DIAGNOSTIC_COLUMNS", "DiagnosticsTable", "diagnostics_table", "run_diagnostics"]
 
 DIAGNOSTIC_COLUMNS = (
     "chains",
@@ -35,6 +35,21 @@ DIAGNOSTIC_COLUMNS = (
     "solver_calls_per_1000",
 )
 """Columns of :func:`diagnostics_table`, in order."""
+
+
+class DiagnosticsTable(pd.DataFrame):
+    """The frame of :func:`diagnostics_table`: a ``pandas.DataFrame`` whose text form
+    (``print``, ``str``, ``repr``) shows every column instead of pandas' truncated view.
+
+    Operations on it (selection, arithmetic) return plain DataFrames.
+    """
+
+    @property
+    def _constructor(self):
+        return pd.DataFrame
+
+    def __repr__(self) -> str:
+        return self.to_string()
 
 
 def _is_arviz(obj) -> bool:
@@ -125,7 +140,8 @@ def diagnostics_table(runs, *, var_name: str = "reward") -> pd.DataFrame:
     -------
     pandas.DataFrame
         Index ``run`` (the labels, or ``"run"``), columns :data:`DIAGNOSTIC_COLUMNS`.
-        Render it with :func:`birl.reports.to_markdown` or ``DataFrame.to_html``.
+        ``print`` shows every column (:class:`DiagnosticsTable`); render it with
+        :func:`birl.reports.to_markdown` or :func:`birl.reports.write_html_report`.
 
     Examples
     --------
@@ -149,4 +165,4 @@ def diagnostics_table(runs, *, var_name: str = "reward") -> pd.DataFrame:
     frame.index.name = "run"
     for col in ("chains", "draws", "states"):
         frame[col] = frame[col].astype(int)
-    return frame
+    return DiagnosticsTable(frame)

@@ -1,4 +1,4 @@
-"""Figures: MCMC trace plots and grid-world reward maps (thesis Figs 6.1–6.5) — DESIGN §8.
+"""Figures: MCMC trace plots and grid-world reward maps (thesis Figs 6.1–6.5).
 
 Figures are built with ``matplotlib.figure.Figure`` directly (no ``pyplot``, no global
 state, no display needed); save them with ``fig.savefig`` or the ``path=`` argument.
@@ -176,7 +176,7 @@ def _xy(n: int, states) -> tuple[np.ndarray, np.ndarray]:
     return s % n, s // n
 
 
-def _heat(fig, ax, n, values, title, cmap="viridis", vmin=None, vmax=None):
+def _heat(fig, ax, n, values, title, cmap="viridis", vmin=None, vmax=None, label="reward"):
     im = ax.imshow(
         _grid(n, values),
         origin="lower",
@@ -187,11 +187,18 @@ def _heat(fig, ax, n, values, title, cmap="viridis", vmin=None, vmax=None):
         interpolation="nearest",
     )
     ax.set_title(title)
-    ax.set_xticks(range(n))
-    ax.set_yticks(range(n))
-    ax.tick_params(labelsize="x-small")
-    fig.colorbar(im, ax=ax, shrink=0.8)
+    _grid_ticks(ax, n)
+    bar = fig.colorbar(im, ax=ax, shrink=0.85)
+    bar.set_label(label)
     return im
+
+
+def _grid_ticks(ax, n):
+    step = max(1, int(np.ceil(n / 10)))
+    ax.set_xticks(range(0, n, step))
+    ax.set_yticks(range(0, n, step))
+    ax.set_xlabel("x")
+    ax.set_ylabel("y", rotation=0, labelpad=8)
 
 
 def _blank_grid(ax, n, title):
@@ -201,13 +208,11 @@ def _blank_grid(ax, n, title):
     ax.set_xticks(np.arange(-0.5, n, 1.0), minor=True)
     ax.set_yticks(np.arange(-0.5, n, 1.0), minor=True)
     ax.grid(which="minor", color="0.8", lw=0.6)
-    ax.set_xticks(range(n))
-    ax.set_yticks(range(n))
-    ax.tick_params(labelsize="x-small")
+    _grid_ticks(ax, n)
     ax.set_title(title)
 
 
-def _draw_path(ax, n, states, colour, start_marker=True):
+def _draw_path(ax, n, states, colour, start_marker=True, bold=False):
     x, y = _xy(n, states)
     if len(x) > 1:
         ax.quiver(
@@ -219,12 +224,17 @@ def _draw_path(ax, n, states, colour, start_marker=True):
             scale_units="xy",
             scale=1,
             color=colour,
-            width=0.008,
-            alpha=0.8,
+            width=0.022 if bold else 0.008,
+            edgecolor="black" if bold else colour,
+            linewidth=1.0 if bold else 0.0,
+            alpha=1.0 if bold else 0.8,
             zorder=6,
         )
     if start_marker:
-        ax.scatter(x[:1], y[:1], marker="s", s=40, color=colour, zorder=7)
+        ax.scatter(x[:1], y[:1], marker="s", s=90 if bold else 40, color=colour,
+                   edgecolors="black" if bold else colour, zorder=7)  # fmt: skip
+    if bold and len(x) > 1:
+        ax.scatter(x[-1:], y[-1:], marker="*", s=220, color=colour, edgecolors="black", zorder=7)
 
 
 def _demo_arrays(demos):
@@ -258,11 +268,12 @@ def reward_map_figure(
 ) -> Figure:
     """Reward-map figure of a grid world (thesis Figs 6.1–6.5).
 
-    Panels, left to right: (a) the demonstrations on the grid (each trajectory's path, a
-    square at its start; arrows of the action direction for an angle action), (b) the true
+    Panels, at most three a row: the demonstrations on the grid (each trajectory's path, a
+    square at its start; arrows of the action direction for an angle action), the true
     reward and the learned reward (posterior mean) on one colour scale, with the objects
-    marked, (c) the posterior standard deviation, (d) a trajectory of the learned policy on
-    the learned reward. Panels (a) and (d) are drawn only when their data are given.
+    marked, the posterior standard deviation, and a trajectory of the learned policy (white
+    arrows, a square at the start and a star at the end) on the learned reward. The
+    demonstrations and the trajectory are drawn only when their data are given.
 
     Parameters
     ----------
@@ -323,8 +334,14 @@ def reward_map_figure(
 
     panels = (["demos"] if d_states is not None else []) + ["true", "mean", "sd"]
     panels += ["traj"] if traj_states is not None else []
-    fig = Figure(figsize=(3.6 * len(panels), 3.6), layout="constrained")
-    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    # At most three panels a row, so that each keeps a readable size on a page.
+    ncols = min(3, len(panels))
+    nrows = -(-len(panels) // ncols)
+    fig = Figure(figsize=(3.9 * ncols, 3.5 * nrows + (0.3 if title else 0.0)), layout="constrained")
+    grid = fig.subplots(nrows, ncols, squeeze=False).ravel()
+    for extra in grid[len(panels) :]:
+        fig.delaxes(extra)
+    axes = grid[: len(panels)]
     vmin, vmax = min(r_true.min(), mean.min()), max(r_true.max(), mean.max())
     letter = iter("abcdefg")
     for ax, kind in zip(axes, panels):
@@ -360,10 +377,12 @@ def reward_map_figure(
             _heat(fig, ax, n, mean, f"({next(letter)}) learned reward (mean)", vmin=vmin, vmax=vmax)
             _draw_objects(ax, rows)
         elif kind == "sd":
-            _heat(fig, ax, n, sd, f"({next(letter)}) posterior std", cmap="magma")
+            _heat(fig, ax, n, sd, f"({next(letter)}) posterior std", cmap="magma",
+                  label="sd of the reward")  # fmt: skip
         else:
-            _heat(fig, ax, n, mean, f"({next(letter)}) learned policy", vmin=vmin, vmax=vmax)
-            _draw_path(ax, n, traj_states, "white")
+            _heat(fig, ax, n, mean, f"({next(letter)}) learned policy", vmin=vmin, vmax=vmax,
+                  label="learned reward")  # fmt: skip
+            _draw_path(ax, n, traj_states, "white", bold=True)
             _draw_objects(ax, rows)
     if title:
         fig.suptitle(title)

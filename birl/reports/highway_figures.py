@@ -1,4 +1,4 @@
-"""Highway and car-following figures (thesis Figs 6.11–6.28) — DESIGN §8.
+"""Highway and car-following figures (thesis Figs 6.11–6.28).
 
 * :func:`highway_reward_map` — the learned reward of the 625-state merge problem as a 25×25
   map (row ``s // 25 = 5·vab + dab``, column ``s % 25 = 5·vac + dac``), posterior mean beside

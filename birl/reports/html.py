@@ -1,40 +1,74 @@
-"""One static HTML index per run: headings, paragraphs, tables and figures — DESIGN §8.
+"""One static HTML index per run: a convergence banner, headings, paragraphs, tables, figures
+and a list of the run's files, rendered through one Jinja2 template.
 
 The page has no external assets: figures are written as PNG files next to ``index.html``
 and linked relatively, tables are inline HTML with a CSV copy beside them, and the style is
-inline CSS. The folder can be copied or archived as a whole.
+inline CSS. The folder can be copied or archived as a whole. The template and its style
+sheet ship with the package (``birl/reports/templates``); every report of birl — the demo,
+Table 6.1, the car-following and highway-merge fits — goes through
+:func:`write_html_report`.
 """
 
 from __future__ import annotations
 
-import html
+import math
 import os
 import re
 import shutil
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
+from functools import cache
+from pathlib import Path, PurePosixPath
 
 import pandas as pd
 from matplotlib.figure import Figure as MplFigure
 
 from birl.reports.tables import _ile_caption, _is_ile_table, format_ile_table, to_csv
 
-__all__ = ["FigureBlock", "Paragraph", "Section", "TableBlock", "write_html_report"]
+__all__ = [
+    "COLUMN_LABELS",
+    "FigureBlock",
+    "Paragraph",
+    "Section",
+    "TableBlock",
+    "column_label",
+    "convergence_banner",
+    "write_html_report",
+]
 
-_CSS = """
-body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; margin: 2em auto;
-       max-width: 1100px; padding: 0 1em; color: #222; line-height: 1.45; }
-h1 { border-bottom: 2px solid #ccc; padding-bottom: .2em; }
-h2 { margin-top: 1.8em; border-bottom: 1px solid #ddd; }
-table { border-collapse: collapse; margin: .6em 0; font-size: .9em; }
-th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: right; }
-th { background: #f3f3f3; }
-figure { margin: 1em 0; }
-figure img { max-width: 100%; border: 1px solid #eee; }
-figcaption, .caption { color: #555; font-size: .9em; }
-nav ul { columns: 2; }
-"""
+#: Resolution of the PNG files written for matplotlib figures.
+FIGURE_DPI = 110
+
+COLUMN_LABELS = {
+    "ile_p1": "ILE (p = 1)",
+    "ile_p2": "ILE (p = 2)",
+    "ile_inf": "ILE (p = ∞)",
+    "evd": "EVD",
+    "chains": "chains",
+    "draws": "draws per chain",
+    "states": "states",
+    "rhat_max": "worst R-hat",
+    "rhat_median": "median R-hat",
+    "ess_bulk_min": "min bulk ESS",
+    "ess_bulk_median": "median bulk ESS",
+    "ess_tail_min": "min tail ESS",
+    "ess_tail_median": "median tail ESS",
+    "acceptance_rate": "mean acceptance probability",
+    "accepted_fraction": "accepted share",
+    "solver_calls": "solver calls",
+    "solver_calls_per_1000": "solver calls per 1,000 draws",
+    "r_hat": "R-hat",
+    "ess_bulk": "bulk ESS",
+    "ess_tail": "tail ESS",
+    "wall_time": "wall time (s)",
+    "cpu_time": "CPU time (s)",
+    "wilcoxon p": "Wilcoxon p",
+}
+"""Raw column names → the headers shown in the HTML tables (the CSV copies keep the raw
+names). A name ``"<raw> <suffix>"`` (e.g. ``"rhat_max (median)"``) gets the label of its
+first word and keeps the suffix."""
+
+_CONVERGENCE_KEYS = ("converged", "rhat_max", "ess_bulk_min", "rhat_threshold", "ess_threshold")
 
 
 @dataclass(frozen=True)
@@ -46,16 +80,24 @@ class Paragraph:
 
 @dataclass(frozen=True)
 class TableBlock:
-    """A table with an optional caption; ``name`` is the stem of its CSV copy."""
+    """A table with an optional caption; ``name`` is the stem of its CSV copy.
+
+    ``index``: show the row labels (default: unless they are a plain ``0..n-1`` range or the
+    single placeholder label ``"run"`` of a one-run :func:`birl.reports.diagnostics_table`).
+    """
 
     frame: pd.DataFrame
     caption: str | None = None
     name: str | None = None
+    index: bool | None = None
 
 
 @dataclass(frozen=True)
 class FigureBlock:
-    """A figure (a matplotlib ``Figure`` or an existing image file) with a caption."""
+    """A figure (a matplotlib ``Figure`` or an existing image file) with a caption.
+
+    The caption is also the image's ``alt`` text; say what is shown and how it was computed.
+    """
 
     figure: object
     caption: str | None = None
@@ -71,6 +113,7 @@ class Section:
     blocks: Sequence = ()
 
 
+# --------------------------------------------------------------------------- helpers
 def _slug(text: str, used: set[str]) -> str:
     base = re.sub(r"[^a-z0-9]+", "-", str(text).lower()).strip("-") or "item"
     slug, i = base, 2
@@ -115,13 +158,221 @@ def _as_sections(sections) -> list[Section]:
     return out
 
 
-def _table_html(frame: pd.DataFrame) -> str:
+def column_label(name) -> str:
+    """The header shown for a raw column name (:data:`COLUMN_LABELS`); others unchanged.
+
+    >>> column_label("ile_p1"), column_label("rhat_max (worst)"), column_label("method")
+    ('ILE (p = 1)', 'worst R-hat (worst)', 'method')
+    """
+    if not isinstance(name, str):
+        return name
+    if name in COLUMN_LABELS:
+        return COLUMN_LABELS[name]
+    hdi = re.fullmatch(r"hdi_([0-9.]+)%", name)
+    if hdi:
+        return f"HDI {hdi.group(1)}%"
+    head, sep, rest = name.partition(" ")
+    if sep and head in COLUMN_LABELS:
+        return f"{COLUMN_LABELS[head]} {rest}"
+    return name
+
+
+def _relabel(index: pd.Index) -> pd.Index:
+    if isinstance(index, pd.MultiIndex):
+        return index.set_levels(
+            [level.map(column_label) for level in index.levels], verify_integrity=False
+        ).set_names([column_label(n) for n in index.names])
+    return index.map(column_label).rename(column_label(index.name))
+
+
+def _placeholder_index(frame: pd.DataFrame) -> bool:
+    index = frame.index
+    if isinstance(index, pd.RangeIndex) and index.name is None:
+        return True
+    return index.name == "run" and list(index) == ["run"]
+
+
+def _table_html(frame: pd.DataFrame, index: bool | None = None) -> str:
     if _is_ile_table(frame):
         frame = format_ile_table(frame)
-    return frame.to_html(border=0, na_rep="–", float_format=lambda v: f"{v:.4g}", escape=True)
+    show_index = not _placeholder_index(frame) if index is None else bool(index)
+    shown = frame.copy()
+    if show_index and not isinstance(shown.columns, pd.MultiIndex):
+        # The row labels as the first column: one header row, not a row of index names.
+        shown.columns.name = None
+        if shown.index.nlevels == 1 and shown.index.name is None:
+            shown.index.name = ""
+        shown = shown.reset_index()
+        show_index = False
+    shown.columns = _relabel(shown.columns)
+    shown.index = _relabel(shown.index)
+    return shown.to_html(
+        border=0,
+        index=show_index,
+        na_rep="–",
+        float_format=lambda v: f"{v:.4g}",
+        escape=True,
+    )
 
 
-def write_html_report(out_dir, *, title: str, sections, intro: str | None = None) -> str:
+def _caption_alt(caption: str | None, stem: str) -> str:
+    if caption:
+        return caption
+    return "Figure: " + stem.replace("-", " ").replace("_", " ")
+
+
+def _number(value, key: str) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise TypeError(
+            f"convergence[{key!r}] must be a number; got {type(value).__name__} {value!r}"
+        ) from None
+
+
+def convergence_banner(convergence) -> dict | None:
+    """The banner of :func:`write_html_report` for a convergence verdict, or ``None``.
+
+    Parameters
+    ----------
+    convergence : None, Mapping, ConvergenceSummary or ConvergedRun
+        A mapping with keys ``converged`` (bool), ``rhat_max``, ``ess_bulk_min``,
+        ``rhat_threshold``, ``ess_threshold`` (numbers) and optionally ``detail`` (a
+        sentence shown under the verdict); or an object with those attributes (a
+        :class:`birl.inference.ConvergenceSummary`) or with a ``summary`` attribute that has
+        them (a :class:`birl.experiments.ConvergedRun`).
+
+    Returns
+    -------
+    dict or None
+        ``state`` (``"ok"`` or ``"bad"``), ``converged``, ``headline``, ``text``, ``detail``.
+        The state is ``"bad"`` when ``converged`` is false or a number is missing (NaN).
+
+    Examples
+    --------
+    >>> b = convergence_banner({"converged": False, "rhat_max": 1.2, "ess_bulk_min": 50,
+    ...                         "rhat_threshold": 1.05, "ess_threshold": 400})
+    >>> b["state"], b["headline"]
+    ('bad', 'NOT CONVERGED:')
+    """
+    if convergence is None:
+        return None
+    if isinstance(convergence, Mapping):
+        values = dict(convergence)
+    else:
+        source = convergence
+        if not hasattr(source, "rhat_max") and hasattr(source, "summary"):
+            source = source.summary
+        values = {k: getattr(source, k) for k in _CONVERGENCE_KEYS if hasattr(source, k)}
+        if len(values) < len(_CONVERGENCE_KEYS):
+            raise TypeError(
+                "convergence must be None, a mapping with keys "
+                f"{', '.join(_CONVERGENCE_KEYS)} (and optionally detail), a "
+                f"ConvergenceSummary or a ConvergedRun; got {type(convergence).__name__}"
+            )
+    missing = [k for k in _CONVERGENCE_KEYS if k not in values]
+    if missing:
+        raise ValueError(
+            f"convergence is missing the key(s) {', '.join(missing)}; got keys "
+            f"{', '.join(map(str, values)) or 'none'}, expected {', '.join(_CONVERGENCE_KEYS)} "
+            "and optionally detail"
+        )
+    unknown = sorted(set(map(str, values)) - {*_CONVERGENCE_KEYS, "detail"})
+    if unknown:
+        raise ValueError(
+            f"convergence has unknown key(s) {', '.join(unknown)}; expected "
+            f"{', '.join(_CONVERGENCE_KEYS)} and optionally detail"
+        )
+    converged = values["converged"]
+    if not isinstance(converged, bool) and type(converged).__name__ != "bool_":
+        raise TypeError(
+            f"convergence['converged'] must be a bool; got {type(converged).__name__} {converged!r}"
+        )
+    rhat, ess = (
+        _number(values["rhat_max"], "rhat_max"),
+        _number(values["ess_bulk_min"], "ess_bulk_min"),
+    )
+    rhat_t = _number(values["rhat_threshold"], "rhat_threshold")
+    ess_t = _number(values["ess_threshold"], "ess_threshold")
+    ok = bool(converged) and math.isfinite(rhat) and math.isfinite(ess)
+    rhat_text = f"{rhat:.3f}" if math.isfinite(rhat) else "not available"
+    ess_text = f"{ess:.0f}" if math.isfinite(ess) else "not available"
+    text = (
+        f"worst R-hat {rhat_text} (threshold ≤ {rhat_t:g}), minimum bulk ESS {ess_text} "
+        f"(threshold ≥ {ess_t:g})."
+    )
+    if not ok:
+        text += " The estimates below do not come from a converged posterior."
+    detail = values.get("detail")
+    return {
+        "state": "ok" if ok else "bad",
+        "converged": ok,
+        "headline": "Converged:" if ok else "NOT CONVERGED:",
+        "text": text,
+        "detail": None if detail is None else str(detail),
+    }
+
+
+def _links(links, out: Path | None) -> list[dict]:
+    if links is None:
+        return []
+    if isinstance(links, str | Mapping) or not isinstance(links, Sequence):
+        raise TypeError(
+            f"links must be a sequence of (label, relative_path) pairs; got {type(links).__name__}"
+        )
+    rows = []
+    for item in links:
+        if not (isinstance(item, tuple | list) and len(item) == 2):
+            raise TypeError(f"each link must be a (label, relative_path) pair; got {item!r}")
+        label, target = item
+        rel = (
+            PurePosixPath(Path(target).as_posix())
+            if isinstance(target, str | os.PathLike)
+            else None
+        )
+        if rel is None or rel.is_absolute() or ".." in rel.parts or ":" in str(rel):
+            raise ValueError(
+                f"link {label!r} must point to a file inside the report folder by a relative "
+                f"path; got {target!r}"
+            )
+        if out is not None and not (out / rel).exists():
+            raise ValueError(
+                f"link {label!r} points to {str(rel)!r}, which does not exist in {str(out)!r}; "
+                "write the file before the report"
+            )
+        rows.append({"label": str(label), "href": rel.as_posix()})
+    return rows
+
+
+@cache
+def _environment():
+    import jinja2
+
+    return jinja2.Environment(
+        loader=jinja2.PackageLoader("birl.reports", "templates"),
+        autoescape=True,
+        trim_blocks=True,
+        lstrip_blocks=True,
+        undefined=jinja2.StrictUndefined,
+    )
+
+
+def _css() -> str:
+    from importlib.resources import files
+
+    return files("birl.reports").joinpath("templates", "report.css").read_text("utf-8")
+
+
+# --------------------------------------------------------------------------- the page
+def write_html_report(
+    out_dir,
+    *,
+    title: str,
+    sections,
+    intro: str | None = None,
+    convergence=None,
+    links=None,
+) -> str:
     """Write ``out_dir/index.html`` with its figures (PNG) and tables (CSV) beside it.
 
     Parameters
@@ -132,11 +383,21 @@ def write_html_report(out_dir, *, title: str, sections, intro: str | None = None
         Page title and top heading.
     sections : sequence of Section or (title, blocks) pairs, or a mapping title → blocks
         Each block is a ``str`` (a paragraph), a ``DataFrame`` (a table; an ILE table is
-        shown as ``mean ± half-width``), a matplotlib ``Figure`` (saved as PNG) or a
+        shown as ``mean ± half-width``; known raw column names get readable headers,
+        :data:`COLUMN_LABELS`), a matplotlib ``Figure`` (saved as PNG) or a
         ``pathlib.Path`` to an image (copied next to the page unless already inside
         ``out_dir``), or a :class:`Paragraph`, :class:`TableBlock`, :class:`FigureBlock`.
     intro : str, optional
         A paragraph under the title.
+    convergence : Mapping, optional
+        The chains' verdict, shown as a green or red banner at the top (see
+        :func:`convergence_banner`): keys ``converged``, ``rhat_max``, ``ess_bulk_min``,
+        ``rhat_threshold``, ``ess_threshold`` and optionally ``detail``. A
+        ``ConvergenceSummary`` or ``ConvergedRun`` is accepted too. ``None``: no banner.
+    links : sequence of (label, relative_path), optional
+        Files of the run listed under "Files" (the NetCDF posterior, the CSVs); each path is
+        relative to ``out_dir`` and must exist once the tables are written (the CSV copy of
+        a table named ``"x"`` is ``"x.csv"``).
 
     Returns
     -------
@@ -154,62 +415,81 @@ def write_html_report(out_dir, *, title: str, sections, intro: str | None = None
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     secs = _as_sections(sections)
-    used: set[str] = {"index"}
-    nav, body = [], []
+    banner = convergence_banner(convergence)
+    _links(links, None)  # the form now; the files once the tables are written
+    used: set[str] = {"index", "convergence"}
+    files_anchor = _slug("files", used)
+    rendered = []
     fig_count = table_count = 0
     for sec in secs:
+        blocks = []
         anchor = _slug(sec.title, used)
-        nav.append(f'<li><a href="#{anchor}">{html.escape(sec.title)}</a></li>')
-        body.append(f'<h2 id="{anchor}">{html.escape(sec.title)}</h2>')
         for item in sec.blocks:
             block = _as_block(item)
             if isinstance(block, Paragraph):
-                body.append(f"<p>{html.escape(block.text)}</p>")
+                blocks.append({"kind": "paragraph", "text": block.text})
             elif isinstance(block, TableBlock):
                 table_count += 1
                 stem = _slug(block.name or f"table-{table_count}", used)
                 to_csv(block.frame, out / f"{stem}.csv")
-                body.append(_table_html(block.frame))
                 caption = block.caption
                 if caption is None and _is_ile_table(block.frame):
                     caption = _ile_caption(block.frame) + "."
-                cap = html.escape(caption) + " " if caption else ""
-                body.append(f'<p class="caption">{cap}<a href="{stem}.csv">CSV</a></p>')
+                blocks.append(
+                    {
+                        "kind": "table",
+                        "html": _table_html(block.frame, block.index),
+                        "caption": caption,
+                        "csv": f"{stem}.csv",
+                    }
+                )
             else:
                 fig_count += 1
                 fig = block.figure
                 if isinstance(fig, MplFigure):
                     stem = _slug(block.name or f"figure-{fig_count}", used)
                     fname = f"{stem}.png"
-                    fig.savefig(out / fname, dpi=110, bbox_inches="tight")
+                    fig.savefig(out / fname, dpi=FIGURE_DPI, bbox_inches="tight")
                 else:
                     src = Path(fig)
                     if not src.is_file():
                         raise ValueError(f"figure file {str(src)!r} does not exist")
+                    stem = src.stem
                     try:
                         fname = src.resolve().relative_to(out.resolve()).as_posix()
                     except ValueError:
                         fname = f"{_slug(block.name or src.stem, used)}{src.suffix}"
                         shutil.copyfile(src, out / fname)
-                cap = block.caption or ""
-                body.append(
-                    f'<figure><a href="{html.escape(fname)}"><img src="{html.escape(fname)}" '
-                    f'alt="{html.escape(cap or fname)}"></a>'
-                    + (f"<figcaption>{html.escape(cap)}</figcaption>" if cap else "")
-                    + "</figure>"
+                blocks.append(
+                    {
+                        "kind": "figure",
+                        "src": fname,
+                        "alt": _caption_alt(block.caption, stem),
+                        "caption": block.caption,
+                    }
                 )
-    head = (
-        '<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
-        f"<title>{html.escape(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n"
-        f"<h1>{html.escape(title)}</h1>\n"
+        rendered.append({"title": sec.title, "anchor": anchor, "blocks": blocks})
+    files = _links(links, out)
+    nav = [{"title": s["title"], "anchor": s["anchor"]} for s in rendered]
+    if files:
+        nav.append({"title": "Files", "anchor": files_anchor})
+    from birl import __version__
+
+    page_html = (
+        _environment()
+        .get_template("report.html.j2")
+        .render(
+            title=title,
+            intro=intro,
+            banner=banner,
+            sections=rendered,
+            nav=nav,
+            links=files,
+            files_anchor=files_anchor,
+            css=_css(),
+            version=__version__,
+        )
     )
-    parts = [head]
-    if intro:
-        parts.append(f"<p>{html.escape(intro)}</p>\n")
-    if len(secs) > 1:
-        parts.append("<nav><ul>\n" + "\n".join(nav) + "\n</ul></nav>\n")
-    parts.append("\n".join(body))
-    parts.append("\n</body>\n</html>\n")
     page = out / "index.html"
-    page.write_text("".join(parts), encoding="utf-8")
+    page.write_text(page_html, encoding="utf-8")
     return str(page)

@@ -1,4 +1,4 @@
-"""Inverse learning error (ILE) and expected value difference (EVD) — DESIGN §4.
+"""Inverse learning error (ILE) and expected value difference (EVD) (thesis §6.1).
 
 Both metrics compare two policies on the **expert's** MDP, each evaluated under the **true**
 reward ``R_E``:

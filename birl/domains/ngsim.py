@@ -72,84 +72,39 @@ import re
 import warnings
 import zlib
 from collections.abc import Iterator
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from birl.domains.ngsim_format import (  # noqa: F401  (the format's names, re-exported)
+    _FREEWAYS,
+    _SESSION_GAP_MS,
+    A_CLIP_FT,
+    COLUMNS,
+    FRAME_S,
+    FREEWAY_LANES,
+    INT_COLUMNS,
+    NON_NEGATIVE,
+    RAW_COLUMNS,
+    SKIP_KINDS,
+    TIMEZONE,
+    UNITS,
+    V_CLASSES,
+    ZONE_COLUMNS,
+    NGSIMFormatError,
+    NGSIMFormatWarning,
+    _codes,
+    _Report,
+)
+from birl.domains.ngsim_pairs import read_pairs, write_ngsim
+from birl.domains.ngsim_smooth import _sema, smooth_kinematics  # noqa: F401
 
 __all__ = [
     "A_CLIP_FT", "COLUMNS", "FREEWAY_LANES", "FRAME_S", "NGSIMFormatError", "NGSIMFormatWarning",
     "NON_NEGATIVE", "RAW_COLUMNS", "SKIP_KINDS", "TIMEZONE", "UNITS", "V_CLASSES", "read_ngsim",
     "read_pairs", "smooth_kinematics", "write_ngsim",
 ]  # fmt: skip
-
-RAW_COLUMNS = (
-    "Vehicle_ID", "Frame_ID", "Total_Frames", "Global_Time", "Local_X", "Local_Y", "Global_X",
-    "Global_Y", "v_Length", "v_Width", "v_Class", "v_Vel", "v_Acc", "Lane_ID", "Preceding",
-    "Following", "Space_Headway", "Time_Headway",
-)  # fmt: skip
-COLUMNS = tuple(c.lower() for c in RAW_COLUMNS)
-INT_COLUMNS = frozenset(("vehicle_id", "frame_id", "total_frames", "global_time", "v_class",
-                         "lane_id", "preceding", "following"))  # fmt: skip
-ZONE_COLUMNS = ("o_zone", "d_zone", "int_id", "section_id", "direction", "movement")
-FRAME_S = 0.1
-A_CLIP_FT = 11.2
-TIMEZONE = "America/Los_Angeles"
-SKIP_KINDS = ("column_count", "non_numeric", "nan", "non_integer", "negative", "out_of_range",
-              "frame_order", "duplicate")  # fmt: skip
-#: Columns whose values cannot be negative (ids, counts, speed, sizes, headways).
-NON_NEGATIVE = ("vehicle_id", "frame_id", "total_frames", "v_length", "v_width", "v_vel",
-                "preceding", "following", "space_headway", "time_headway")  # fmt: skip
-#: ``v_Class``: 1 motorcycle, 2 automobile, 3 truck.
-V_CLASSES = (1, 2, 3)
-#: ``Lane_ID`` on the freeways (I-80: 1–6 mainline, 7 on-ramp; US-101: 1–5, 6 auxiliary,
-#: 7 on-ramp, 8 off-ramp).
-FREEWAY_LANES = (1, 8)
-_FREEWAYS = ("i80", "us101")
-_FT, _FPS, _FPS2, _NONE = "ft", "ft/s", "ft/s^2", "-"
-UNITS = {
-    "vehicle_id": _NONE, "frame_id": "frame (0.1 s)", "total_frames": "frames",
-    "global_time": "ms since 1970-01-01 UTC", "local_x": _FT, "local_y": _FT, "global_x": _FT,
-    "global_y": _FT, "v_length": _FT, "v_width": _FT, "v_class": _NONE, "v_vel": _FPS,
-    "v_acc": _FPS2, "lane_id": _NONE, "preceding": _NONE, "following": _NONE,
-    "space_headway": _FT, "time_headway": "s", "v_vel_smooth": _FPS, "v_acc_smooth": _FPS2,
-}  # fmt: skip
-_SESSION_GAP_MS = 60_000
-_PAIRS_FILE = "i80_0400_0415_carfollowing_pairs.parquet"
-
-
-class NGSIMFormatError(ValueError):
-    """A malformed NGSIM file; ``source``, ``line`` (1-based) and ``kind`` locate it."""
-
-    def __init__(self, source: str, line: int, kind: str, detail: str):
-        self.source, self.line, self.kind = source, int(line), kind
-        super().__init__(f"{source} line {line}: {detail}")
-
-
-class NGSIMFormatWarning(UserWarning):
-    """Rows were skipped by ``read_ngsim(..., strict=False)``; counts in ``attrs["skipped"]``."""
-
-
-class _Report:
-    """Skip counts by kind and the first line numbers of each (``strict=False``)."""
-
-    def __init__(self, source: str, strict: bool):
-        self.source, self.strict = source, strict
-        self.counts = dict.fromkeys(SKIP_KINDS, 0)
-        self.lines: dict[str, list[int]] = {k: [] for k in SKIP_KINDS}
-        self.blank = 0
-
-    def flag(self, kind: str, lines: np.ndarray, detail) -> None:
-        """Raise for the first of ``lines`` (strict) or count them all; ``detail(i)`` explains."""
-        if len(lines) == 0:
-            return
-        i = int(np.argmin(lines))
-        if self.strict:
-            raise NGSIMFormatError(self.source, int(lines[i]), kind, detail(i))
-        self.counts[kind] += len(lines)
-        self.lines[kind] = sorted(self.lines[kind] + np.sort(lines)[:20].tolist())[:20]
-
 
 # ----------------------------------------------------------------------------- streaming
 
@@ -559,10 +514,6 @@ def _sessions_table(df: pd.DataFrame) -> list[dict]:
     return tab.reset_index().astype({"location": str}).to_dict("records")
 
 
-def _codes(s: pd.Series) -> np.ndarray:
-    return s.to_numpy() if s.dtype.kind in "iu" else pd.factorize(s, sort=True)[0]
-
-
 def _check_rows(df: pd.DataFrame, keys: list[str], report: _Report, check_order: bool):
     """Flag duplicate (key, frame) rows and, if asked, frames going back within a vehicle."""
     line = df["_line"].to_numpy()
@@ -619,253 +570,3 @@ def _check_rows(df: pd.DataFrame, keys: list[str], report: _Report, check_order:
     )
     bad = dup | back
     return df.loc[~bad].reset_index(drop=True) if bad.any() else df
-
-
-# ----------------------------------------------------------------------------- smoothing
-
-
-def _segments(df: pd.DataFrame, keys: list[str]) -> tuple[np.ndarray, np.ndarray]:
-    """Position in and distance to the end of each contiguous (step-1 frame) run, shape (N,)."""
-    frame = df["frame_id"].to_numpy()
-    start = np.r_[True, np.diff(frame) != 1]
-    for k in keys:
-        v = df[k].to_numpy()
-        start[1:] |= v[1:] != v[:-1]
-    idx = np.arange(len(frame))
-    first = np.maximum.accumulate(np.where(start, idx, 0))
-    end = np.r_[np.flatnonzero(start)[1:], len(frame)] - 1
-    last = end[np.cumsum(start) - 1]
-    return idx - first, last - idx
-
-
-def _sema(x: np.ndarray, pos: np.ndarray, rem: np.ndarray, width: float, dt_s: float):
-    """Symmetric exponential moving average (Thiemann et al. 2008, eq. 1), per segment.
-
-    ``x̃ᵢ = Σ_{|k|≤Dᵢ} x_{i+k} wᵏ / Σ_{|k|≤Dᵢ} wᵏ`` with ``w = e^{−1/Δ}``, ``Δ = width/dt``,
-    ``Dᵢ = min(3Δ, pos_i, rem_i)`` (the window shrinks symmetrically at a segment's ends).
-    In O(N): with ``F(i) = Σ_{k≥0} wᵏ x_{i+k}`` and ``B(i) = Σ_{k≥0} wᵏ x_{i−k}`` (two
-    first-order recursions over the whole array), ``Σ_{k=0}^{D} wᵏ x_{i+k} = F(i) −
-    w^{D+1} F(i+D+1)``, likewise for B, and ``Σ_{|k|≤D} w^{|k|} = 1 + 2w(1 − w^D)/(1 − w)``.
-    """
-    from scipy.signal import lfilter
-
-    delta = width / dt_s
-    w = np.exp(-1.0 / delta)
-    d = np.minimum(np.minimum(pos, rem), int(round(3 * delta)))
-    x = np.asarray(x, dtype=float)
-    i = np.arange(len(x))
-    fwd = np.r_[lfilter([1.0], [1.0, -w], x[::-1])[::-1], 0.0]  # fwd[i] = F(i), F(N) = 0
-    bwd = np.r_[0.0, lfilter([1.0], [1.0, -w], x)]  # bwd[i + 1] = B(i), B(-1) = 0
-    wd = w ** (d + 1.0)
-    num = fwd[i] - wd * fwd[i + d + 1] + bwd[i + 1] - wd * bwd[i - d] - x
-    return num / (1.0 + 2.0 * w * (1.0 - w**d) / (1.0 - w))
-
-
-def _diff(x: np.ndarray, pos: np.ndarray, rem: np.ndarray, dt_s: float) -> np.ndarray:
-    """Central differences inside a segment, one-sided at its ends, 0 on single points."""
-    nxt = np.r_[x[1:], x[-1:]] if len(x) else x
-    prv = np.r_[x[:1], x[:-1]] if len(x) else x
-    hi = np.where(rem > 0, nxt, x)
-    lo = np.where(pos > 0, prv, x)
-    span = ((rem > 0).astype(float) + (pos > 0)) * dt_s
-    return np.divide(hi - lo, span, out=np.zeros(len(x)), where=span > 0)
-
-
-def smooth_kinematics(
-    df: pd.DataFrame,
-    method: str = "ema",
-    *,
-    width_x: float = 0.5,
-    width_v: float = 1.0,
-    width_a: float = 4.0,
-    window_s: float = 2.0,
-    polyorder: int = 3,
-    a_max: float = A_CLIP_FT,
-    position: str = "local_y",
-    frame_s: float = FRAME_S,
-) -> pd.DataFrame:
-    """Speed and acceleration recomputed from positions, per vehicle; adds two columns.
-
-    Differentiating noisy positions amplifies the noise (Thiemann, Treiber & Kesting 2008),
-    so the raw ``v_vel``/``v_acc`` are kept and ``v_vel_smooth``, ``v_acc_smooth`` added
-    (units of ``position`` per s, per s²). Each trajectory is cut into runs of consecutive
-    frames (grouped by ``location``, ``session``, ``vehicle_id`` where present; the frame must
-    be sorted within a vehicle) and smoothed run by run:
-
-    * ``"ema"``: the symmetric exponential moving average of Thiemann et al. (see
-      :func:`_sema`): positions with width ``width_x`` (0.5 s, their position width),
-      velocity = central difference of the smoothed positions, smoothed with ``width_v``
-      (1 s), acceleration = central difference of that, smoothed with ``width_a`` (4 s);
-      the v/a widths are those of the NGSIM.jl implementation of the same filter.
-    * ``"savgol"``: Savitzky–Golay on positions, window ``window_s`` (rounded to an odd number
-      of frames, shrunk on short runs), polynomial order ``polyorder``; v and a are the
-      filter's first and second derivatives.
-
-    Accelerations are clipped to ``±a_max`` (11.2 ft/s², NGSIM's own bound).
-
-    Parameters
-    ----------
-    df : DataFrame with ``frame_id``, ``vehicle_id`` and ``position`` (shape (N, ...))
-    method : {"ema", "savgol"}
-
-    Returns
-    -------
-    DataFrame
-        A copy of ``df`` with ``v_vel_smooth`` and ``v_acc_smooth`` (N,).
-
-    References
-    ----------
-    C. Thiemann, M. Treiber, A. Kesting, "Estimating acceleration and lane-changing dynamics
-    from Next Generation Simulation trajectory data", TRR 2088 (2008); arXiv:0804.0108.
-    """
-    if method not in ("ema", "savgol"):
-        raise ValueError(f"method must be 'ema' or 'savgol'; got {method!r}")
-    missing = [c for c in ("vehicle_id", "frame_id", position) if c not in df]
-    if missing:
-        raise ValueError(f"smooth_kinematics needs columns {missing}; got {list(df.columns)}")
-    if min(width_x, width_v, width_a, window_s, frame_s) <= 0 or a_max <= 0:
-        raise ValueError("smoothing widths, window_s, frame_s and a_max must be positive")
-    keys = [c for c in ("location", "session", "vehicle_id") if c in df]
-    order = np.lexsort([_codes(df[c]) for c in reversed([*keys, "frame_id"])])
-    ordered = bool(np.all(order == np.arange(len(df))))
-    sdf = df if ordered else df.iloc[order]
-    pos, rem = _segments(sdf, keys)
-    y = sdf[position].to_numpy(dtype=float)
-    if method == "ema":
-        ys = _sema(y, pos, rem, width_x, frame_s)
-        v = _sema(_diff(ys, pos, rem, frame_s), pos, rem, width_v, frame_s)
-        a = _sema(_diff(v, pos, rem, frame_s), pos, rem, width_a, frame_s)
-    else:
-        from scipy.signal import savgol_filter
-
-        v, a = _diff(y, pos, rem, frame_s), np.zeros(len(y))
-        w0 = int(round(window_s / frame_s)) // 2 * 2 + 1  # odd number of frames
-        w0 = max(w0, polyorder + 2 + polyorder % 2)
-        for s in np.flatnonzero(pos == 0):
-            n = rem[s] + 1
-            w = min(w0, n if n % 2 else n - 1)
-            if w <= polyorder:
-                continue
-            seg = slice(s, s + n)
-            v[seg] = savgol_filter(y[seg], w, polyorder, deriv=1, delta=frame_s)
-            a[seg] = savgol_filter(y[seg], w, polyorder, deriv=2, delta=frame_s)
-    a = np.clip(a, -a_max, a_max)
-    if not ordered:
-        v[order], a[order] = v.copy(), a.copy()
-    out = df.copy(deep=False)  # copy-on-write: the caller's frame is left as it was
-    out["v_vel_smooth"] = v
-    out["v_acc_smooth"] = a
-    return out
-
-
-# ----------------------------------------------------------------------------- writer, pairs
-
-
-def write_ngsim(df: pd.DataFrame, path, *, decimals: int = 3) -> Path:
-    """Write ``df`` (snake_case NGSIM columns) as raw 18-column text, gzip if ``.gz``.
-
-    Fields are separated by one space, integers written as integers and the floats rounded
-    to ``decimals`` decimals (NGSIM itself uses ≤ 3; trailing zeros are not written); rows in
-    the order of ``df``; no header.
-    Reading the file back with :func:`read_ngsim` returns the same values rounded to
-    ``decimals``.
-
-    Raises
-    ------
-    ValueError
-        A missing column, or a missing/non-finite/non-integral value where an integer or a
-        number is needed.
-    """
-    path = Path(path)
-    missing = [c for c in COLUMNS if c not in df]
-    if missing:
-        raise ValueError(f"write_ngsim needs columns {missing}; expected all of {COLUMNS}")
-    import pyarrow as pa
-    from pyarrow import csv as pacsv
-
-    cols = {}
-    for c in COLUMNS:
-        v = pd.to_numeric(df[c], errors="coerce").to_numpy(dtype=float)
-        bad = ~np.isfinite(v) | ((v != np.round(v)) if c in INT_COLUMNS else False)
-        if bad.any():
-            r = int(np.argmax(bad))
-            val = df[c].iloc[r]
-            val = val.item() if isinstance(val, np.generic) else val
-            need = "an integer" if c in INT_COLUMNS else "a finite number"
-            raise ValueError(f"write_ngsim: column {c} row {r} is {val!r}; need {need}")
-        cols[c] = v.astype(np.int64) if c in INT_COLUMNS else np.round(v, int(decimals))
-    table = pa.table(cols)
-    opts = pacsv.WriteOptions(include_header=False, delimiter=" ", quoting_style="none")
-    with pa.output_stream(path, compression="gzip" if path.suffix == ".gz" else None) as fh:
-        pacsv.write_csv(table, fh, opts)
-    return path
-
-
-_PAIR_LENGTHS = ("local_x", "local_y", "v_length", "v_width", "space_headway")
-_PAIR_LENGTHS += ("preceding_local_y", "preceding_length", "preceding_width")
-_PAIR_INTS = ("vehicle_id", "frame_id", "v_class", "lane_id", "preceding", "preceding_class")
-
-
-def read_pairs(path=None, *, units: str = "m") -> pd.DataFrame:
-    """The shipped real NGSIM I-80 car-following pairs (4:00–4:15 pm, 13 April 2005).
-
-    100 follower–leader pairs, 47,908 rows at 10 Hz (``data/ngsim/README.md`` gives the
-    lineage and the CC BY-SA 4.0 attribution to U.S. DOT FHWA). The file is in metric units
-    (m, m/s, m/s²); ``units="ft"`` converts lengths, speeds and accelerations to ft, ft/s,
-    ft/s² (÷ 0.3048), the units of raw NGSIM and of the highway domain.
-
-    Parameters
-    ----------
-    path : str or Path, optional
-        Defaults to the packaged ``birl/data/ngsim/i80_0400_0415_carfollowing_pairs.parquet``.
-    units : {"m", "ft"}
-
-    Returns
-    -------
-    DataFrame (47908, 22) for the packaged file
-        ``pair_id`` ("follower-leader"), ``time`` (s since the pair's start), ``duration``
-        (s), the follower's NGSIM fields and the leader's (``preceding_*``); ids, frame,
-        class and lane as int64; ``attrs["units"]``; ``attrs["frame_gaps"]`` lists the frames
-        that follow a hole in a pair. In the packaged file two pairs have one: 398-390 jumps
-        from frame 1632 to 1719 and 1175-1167 from 3346 to 3407 while ``time`` steps 0.1 s
-        (positions jump ~64 m); split such pairs at the gap before simulating over ``time``.
-
-    Examples
-    --------
-    >>> pairs = read_pairs(units="ft")
-    >>> pairs.shape, pairs["pair_id"].nunique(), pairs.attrs["units"]["v_vel"]
-    ((47908, 22), 100, 'ft/s')
-    """
-    if units not in ("m", "ft"):
-        raise ValueError(f"units must be 'm' or 'ft'; got {units!r}")
-    if path is None:
-        ref = resources.files("birl") / "data" / "ngsim" / _PAIRS_FILE
-        with resources.as_file(ref) as p:
-            df = pd.read_parquet(p)
-    else:
-        df = pd.read_parquet(path)
-    need = {"pair_id", "time", "v_vel", "v_acc", "preceding_vel", *_PAIR_LENGTHS, *_PAIR_INTS}
-    missing = sorted(need - set(df.columns))
-    if missing:
-        raise ValueError(f"car-following pairs file lacks columns {missing}")
-    for c in _PAIR_INTS:
-        df[c] = pd.to_numeric(df[c].astype(str) if df[c].dtype == "category" else df[c])
-        df[c] = df[c].astype(np.int64)
-    df["pair_id"] = df["pair_id"].astype(str)
-    f = 1 / 0.3048 if units == "ft" else 1.0
-    u = "ft" if units == "ft" else "m"
-    for c in _PAIR_LENGTHS + ("v_vel", "preceding_vel", "v_acc", "preceding_acc"):
-        df[c] = df[c].astype(float) * f
-    df.attrs["units"] = {
-        **{c: u for c in _PAIR_LENGTHS},
-        **{c: f"{u}/s" for c in ("v_vel", "preceding_vel")},
-        **{c: f"{u}/s^2" for c in ("v_acc", "preceding_acc")},
-        **{c: "s" for c in ("time", "duration", "time_headway")},
-    }
-    df.attrs["frame_s"] = FRAME_S
-    step = df.groupby("pair_id", sort=False)["frame_id"].diff()
-    gaps = df.loc[step.gt(1).to_numpy(), ["pair_id", "frame_id"]].assign(missing=step - 1)
-    df.attrs["frame_gaps"] = [
-        dict(pair_id=p, frame_id=int(f), frames_missing=int(m)) for p, f, m in gaps.to_numpy()
-    ]
-    return df

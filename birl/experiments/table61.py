@@ -14,9 +14,14 @@
 * ``mcmc-diagnostics-trial-0.csv`` — R-hat, bulk/tail ESS, acceptance and solver calls of
   trial 0 of every setting (:func:`birl.reports.diagnostics_table` on the saved NetCDF
   posteriors) and ``mcmc-diagnostics-all-trials.csv``, summarised over all trials;
+* ``uncertainty-s{setting}-{method}.png`` and ``posterior-s{setting}-{method}.csv`` — for
+  trial 0 of the largest setting and each BIRL method with a saved posterior, maps of the
+  posterior standard deviation and 90% HDI and the per-state table (mean, sd, HDI, R-hat,
+  bulk ESS; :func:`birl.reports.state_summary`);
 * ``runtime-per-trial.csv`` — seconds per trial of each method and setting; ``trials.csv`` —
   every trial's record (metrics, wall time, diagnostics);
-* ``index.html`` linking all of it (:func:`birl.reports.write_html_report`).
+* ``index.html`` linking all of it (:func:`birl.reports.write_html_report`), with a banner
+  giving the share of BIRL trials whose chains converged and the worst R-hat / least ESS.
 
 ``birl report RUN_DIR`` calls ``build_report(RUN_DIR)``.
 """
@@ -34,12 +39,18 @@ from birl.experiments.folder import RunFolder, load_posterior
 from birl.experiments.storage import CorruptFileError, is_temporary, read_json
 from birl.experiments.trials import build_trial
 
-__all__ = ["build_report", "diagnostics_summary", "runtime_table"]
+__all__ = [
+    "build_report",
+    "convergence_overview",
+    "diagnostics_summary",
+    "runtime_table",
+]
 
 METRICS = ("ile_p1", "ile_p2", "evd")
 """The metrics tabulated, as ``learning_metrics`` names them."""
 
 _STEMS = {"ile_p1": "ile-p1", "ile_p2": "ile-p2", "evd": "evd"}
+_LABELS = {"ile_p1": "ILE (p = 1)", "ile_p2": "ILE (p = 2)", "evd": "EVD"}
 
 
 def runtime_table(results: pd.DataFrame, methods=None) -> pd.DataFrame:
@@ -146,7 +157,8 @@ def paired_comparison(
     return pd.DataFrame(rows).set_index(["method", "setting"])
 
 
-#: R-hat thresholds of the convergence protocol (DESIGN §3a); bulk ESS ≥ :data:`ESS_MIN`.
+#: R-hat thresholds of the convergence protocol (R-hat ≤ 1.01 for NUTS as Vehtari et al.
+#: 2021 recommend; 1.05 for the lattice random walk of PolicyWalk); bulk ESS ≥ :data:`ESS_MIN`.
 RHAT_MAX = {"nuts": 1.01, "policywalk": 1.05}
 ESS_MIN = 400.0
 
@@ -156,12 +168,8 @@ def rhat_threshold(method: str) -> float:
     return RHAT_MAX["nuts"] if "nuts" in str(method) else RHAT_MAX["policywalk"]
 
 
-def converged_shares(results: pd.DataFrame) -> pd.Series:
-    """Share of each (method, setting)'s BIRL trials whose worst R-hat and least bulk ESS met
-    the thresholds (:func:`rhat_threshold`, :data:`ESS_MIN`)."""
-    birl = results[results["mcmc_rhat_max"].notna()]
-    if birl.empty:
-        return pd.Series(dtype=float)
+def _trial_converged(birl: pd.DataFrame) -> pd.Series:
+    """Per BIRL trial: did its worst R-hat and least bulk ESS meet the thresholds?"""
     limit = birl["method"].map(rhat_threshold)
     ok = (birl["mcmc_rhat_max"] <= limit) & (birl["mcmc_ess_bulk_min"] >= ESS_MIN)
     if "diag_converged" in birl.columns:
@@ -169,7 +177,58 @@ def converged_shares(results: pd.DataFrame) -> pd.Series:
         # counts a coordinate every chain holds at one value as known exactly).
         own = birl["diag_converged"]
         ok = ok.where(own.isna(), own.astype(bool))
+    return ok.astype(bool)
+
+
+def converged_shares(results: pd.DataFrame) -> pd.Series:
+    """Share of each (method, setting)'s BIRL trials whose worst R-hat and least bulk ESS met
+    the thresholds (:func:`rhat_threshold`, :data:`ESS_MIN`)."""
+    birl = results[results["mcmc_rhat_max"].notna()]
+    if birl.empty:
+        return pd.Series(dtype=float)
+    ok = _trial_converged(birl)
     return ok.astype(float).groupby([birl["method"], birl["setting"]], sort=False).mean()
+
+
+def convergence_overview(results: pd.DataFrame, minimum: float = 0.95) -> dict | None:
+    """The report's convergence banner (:func:`birl.reports.write_html_report`): converged
+    when every BIRL trial's chains met the thresholds; the worst R-hat and least bulk ESS of
+    any trial; the detail gives the share of converged trials. ``None`` without BIRL trials.
+    """
+    if "mcmc_rhat_max" not in results.columns:
+        return None
+    birl = results[results["mcmc_rhat_max"].notna()]
+    if birl.empty:
+        return None
+    ok = _trial_converged(birl)
+    worst = birl.loc[birl["mcmc_rhat_max"].idxmax()]
+    by_threshold: dict[float, set] = {}
+    for method in birl["method"]:
+        by_threshold.setdefault(rhat_threshold(method), set()).add(method)
+    shares = converged_shares(results)
+    marked = int((shares < minimum).sum())
+    rule = "; ".join(
+        f"R-hat ≤ {t:g} for {', '.join(sorted(ms))}" for t, ms in sorted(by_threshold.items())
+    )
+    detail = (
+        f"{int(ok.sum())} of {len(ok)} BIRL trials ({100 * ok.mean():.0f}%) converged ({rule}; "
+        f"bulk ESS ≥ {ESS_MIN:g}); the worst R-hat is that of {worst['method']} setting "
+        f"{worst['setting']} trial {worst['trial']}. "
+        + (
+            f"{marked} (method, setting) cell(s) had fewer than {100 * minimum:g}% converged "
+            "trials and are marked † in the ILE tables."
+            if marked
+            else f"Every (method, setting) cell has at least {100 * minimum:g}% converged trials."
+        )
+    )
+    return {
+        "converged": bool(ok.all()),
+        "rhat_max": float(birl["mcmc_rhat_max"].max()),
+        "ess_bulk_min": float(birl["mcmc_ess_bulk_min"].min()),
+        "rhat_threshold": float(rhat_threshold(worst["method"])),
+        "ess_threshold": float(ESS_MIN),
+        "detail": detail,
+    }
 
 
 def convergence_warning(results: pd.DataFrame, minimum: float = 0.95) -> str | None:
@@ -220,7 +279,9 @@ def _trial0_diagnostics(folders: list[RunFolder], results: pd.DataFrame) -> pd.D
         runs[f"{row.method} / setting {row.setting}"] = _load_netcdf(path)
     if not runs:
         return pd.DataFrame()
-    return diagnostics_table(runs)
+    table = diagnostics_table(runs)
+    table.index.name = "method / setting"
+    return table
 
 
 def _sessions(folder: RunFolder) -> list[dict]:
@@ -296,6 +357,64 @@ def _figures(folders, results: pd.DataFrame, config: dict, methods, out: Path) -
     return blocks
 
 
+def _uncertainty(folders, results: pd.DataFrame, config: dict, out: Path):
+    """Posterior sd / 90% HDI maps and per-state tables of trial 0 of the largest setting, for
+    each BIRL method with a saved posterior; returns the blocks and the CSV links."""
+    from birl.reports import (
+        FigureBlock,
+        Paragraph,
+        state_summary,
+        state_table_blocks,
+        uncertainty_map_figure,
+    )
+
+    if results.empty or "posterior" not in results.columns:
+        return [], []
+    last = list(dict.fromkeys(results["setting"]))[-1]
+    rows = results[
+        (results["setting"] == last) & (results["trial"] == 0) & results["posterior"].notna()
+    ]
+    if rows.empty:
+        return [], []
+    world, _, _ = build_trial(config["domain"], last, 0, config["root_seed"])
+    blocks, links = [], []
+    for _, row in rows.iterrows():
+        method = row["method"]
+        source = folders[int(row["run"])].root / row["posterior"]
+        summary = state_summary(_load_netcdf(source), hdi_prob=0.9)
+        csv = f"posterior-s{last}-{method}.csv"
+        summary.to_csv(out / csv, index=False)
+        name = f"uncertainty-s{last}-{method}.png"
+        uncertainty_map_figure(
+            int(world.n),
+            None,
+            objects=getattr(world, "objects", None),
+            summary=summary,
+            path=out / name,
+            title=f"Setting {last}, trial 0 — {method}",
+        )
+        blocks.append(
+            Paragraph(
+                f"Setting {last}, trial 0, {method}: the posterior saved in the run folder "
+                f"as {row['posterior']} (ArviZ NetCDF, every chain's kept draws)."
+            )
+        )
+        blocks.append(
+            FigureBlock(
+                out / name,
+                caption=f"Posterior uncertainty of the reward per state, setting {last}, trial "
+                f"0, {method}, from all chains and kept draws: (a) the standard deviation, "
+                "(b, c) the bounds of the 90% highest-density interval (ArviZ's az.hdi, on one "
+                "colour scale), (d) the interval's width.",
+            )
+        )
+        blocks += state_table_blocks(
+            summary, full_csv=csv, max_rows=25, name=f"posterior-worst-s{last}-{method}"
+        )
+        links.append((f"Per-state posterior, setting {last}, trial 0, {method} (CSV)", csv))
+    return blocks, links
+
+
 def _summary(folders, sessions, results, settings, methods, num_failed, config) -> str:
     """One paragraph: what ran, on what, for how long, under which load; what the metrics are."""
     counts = results.groupby("method", sort=False)["trial"].size()
@@ -319,8 +438,8 @@ def _summary(folders, sessions, results, settings, methods, num_failed, config) 
     return (
         f"{len(results)} trials finished over settings {', '.join(map(str, settings))} "
         f"(trials per method: {per_method}; {num_failed} failed), root seed "
-        f"{config['root_seed']}, domain {config['domain']} (the thesis Object-World, DESIGN "
-        f"§6.1). {'; '.join(runs)}. ILE_p = ‖V^{{π*_E}} − V^{{π_L}}‖_p and EVD = mean_s "
+        f"{config['root_seed']}, domain {config['domain']} (the thesis Object-World, §6.1 of "
+        f"the thesis). {'; '.join(runs)}. ILE_p = ‖V^{{π*_E}} − V^{{π_L}}‖_p and EVD = mean_s "
         "(V^{π*_E} − V^{π_L}), both under the true reward on the expert's lifted MDP; π_L is "
         "the optimal policy of the learned reward (the posterior mean for BIRL)."
     )
@@ -517,6 +636,7 @@ def build_report(
     own_methods = [m for m in methods if m in set(own["method"])]
     diag_0 = _trial0_diagnostics(folders, own)
     fig_blocks = _figures(folders, own, config, own_methods, out) if figures else []
+    unc_blocks, unc_links = _uncertainty(folders, own, config, out) if figures else ([], [])
 
     captions = {
         "ile_p1": "ILE, p = 1 (sum over states of the value lost)",
@@ -573,6 +693,8 @@ def build_report(
         sections.append(("MCMC diagnostics", diag_blocks))
     if fig_blocks:
         sections.append(("Reward maps", fig_blocks))
+    if unc_blocks:
+        sections.append(("Posterior uncertainty", unc_blocks))
     if failures:
         frame = pd.DataFrame([f._asdict() for f in failures])
         sections.append(("Failures", [TableBlock(frame, name="failures")]))
@@ -581,12 +703,29 @@ def build_report(
         frame = pd.DataFrame([{"key": k, "value": json.dumps(v)} for k, v in cfg.items()])
         title = "Run configuration" + (f" ({fo.root.name})" if len(folders) > 1 else "")
         sections.append((title, [TableBlock(frame.set_index("key"), name=f"configuration-{i}")]))
+    links = [
+        ("Every trial's record (CSV)", "trials.csv"),
+        ("ILE and EVD tables (Markdown)", "table61.md"),
+        ("ILE and EVD tables (LaTeX)", "table61.tex"),
+        *[(f"{_LABELS[m]} table (CSV)", f"{_STEMS[m]}.csv") for m in METRICS],
+    ]
+    if not runtime.empty:
+        links.append(("Seconds per trial (CSV)", "runtime-per-trial.csv"))
+    if not diag_all.empty:
+        links.append(("MCMC diagnostics, all trials (CSV)", "mcmc-diagnostics-all-trials.csv"))
+    if not diag_0.empty:
+        links.append(("MCMC diagnostics, trial 0 (CSV)", "mcmc-diagnostics-trial-0.csv"))
+    if not paired.empty:
+        links.append(("Paired comparison with GPIRL (CSV)", "paired-vs-gpirl.csv"))
+    links += unc_links
     return Path(
         write_html_report(
             out,
             title="Table 6.1 — ILE on the thesis Object-World",
             sections=sections,
-            intro=f"Run folder(s) {', '.join(str(f.root) for f in folders)}. Tables as "
-            "Markdown and LaTeX: table61.md, table61.tex; every trial: trials.csv.",
+            intro=f"Run folder(s) {', '.join(str(f.root) for f in folders)}; the posteriors "
+            "of the BIRL trials are in each run folder's posteriors/ (ArviZ NetCDF).",
+            convergence=convergence_overview(results),
+            links=links,
         )
     )

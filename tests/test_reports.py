@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import types
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -14,6 +15,7 @@ from matplotlib.figure import Figure
 from numpyro.infer import MCMC
 from scipy import stats
 
+import birl
 from birl.inference import ExactSolver, PolicyWalk
 from birl.models import (
     ActionSpace,
@@ -27,6 +29,8 @@ from birl.reports import (
     FigureBlock,
     Section,
     arviz_io,
+    column_label,
+    convergence_banner,
     diagnostics_table,
     evd,
     format_ile_table,
@@ -44,12 +48,16 @@ from birl.reports import (
     posterior_reward,
     reward_map_figure,
     save_netcdf,
+    state_summary,
+    state_table_blocks,
     to_csv,
     to_inference_data,
     to_latex,
     to_markdown,
     trace_plot,
+    uncertainty_map_figure,
     world_reward_map_figure,
+    worst_states,
     write_html_report,
 )
 
@@ -565,3 +573,215 @@ def test_write_html_report(mcmc, tmp_path):
     assert "http://" not in text and "https://" not in text
     with pytest.raises(TypeError, match="a report block must be"):
         write_html_report(tmp_path / "bad", title="x", sections={"s": [object()]})
+
+
+def test_html_report_banner_links_headers_and_alt(mcmc, tmp_path):
+    out = tmp_path / "page"
+    out.mkdir()
+    (out / "posterior.nc").write_bytes(b"x")
+    fig = trace_plot(mcmc)
+    bad = {"converged": False, "rhat_max": 1.31, "ess_bulk_min": 42.0}
+    bad |= {"rhat_threshold": 1.05, "ess_threshold": 400.0, "detail": "4 chains × 40"}
+    page = write_html_report(
+        out,
+        title="Run",
+        sections={
+            "Diagnostics": [diagnostics_table(mcmc)],
+            "ILE": [pd.DataFrame({"ile_p1": [1.0], "rhat_max (worst)": [1.2]})],
+            "Traces": [FigureBlock(fig, caption="Draws of two states, one colour per chain.")],
+        },
+        convergence=bad,
+        links=[("Posterior draws (NetCDF)", "posterior.nc"), ("Diagnostics", "table-1.csv")],
+    )
+    text = open(page, encoding="utf-8").read()
+    assert 'class="banner bad"' in text and "NOT CONVERGED:" in text
+    assert (
+        "worst R-hat 1.310 (threshold ≤ 1.05)" in text and "bulk ESS 42 (threshold ≥ 400)" in text
+    )
+    assert "4 chains × 40" in text
+    assert 'alt="Draws of two states, one colour per chain."' in text
+    assert '<a href="posterior.nc">Posterior draws (NetCDF)</a>' in text and 'href="#files"' in text
+    assert "<th>ILE (p = 1)</th>" in text and "<th>worst R-hat (worst)</th>" in text
+    assert "<th>min bulk ESS</th>" in text and "ile_p1" not in text
+    assert "<th>run</th>" not in text and ">run<" not in text  # no placeholder index
+    assert "DESIGN" not in text
+    good = dict(bad, converged=True, rhat_max=1.01, ess_bulk_min=812.0)
+    page = write_html_report(tmp_path / "ok", title="Run", sections={}, convergence=good)
+    text = open(page, encoding="utf-8").read()
+    assert 'class="banner ok"' in text and "Converged:" in text and "NOT CONVERGED" not in text
+    page = write_html_report(tmp_path / "none", title="Run", sections={})
+    assert 'id="convergence"' not in open(page, encoding="utf-8").read()
+
+
+def test_html_report_input_errors(tmp_path):
+    keys = {"converged": True, "rhat_max": 1.0, "ess_bulk_min": 500.0, "rhat_threshold": 1.05}
+    with pytest.raises(ValueError, match="missing the key\\(s\\) ess_threshold; got keys"):
+        write_html_report(tmp_path, title="x", sections={}, convergence=keys)
+    with pytest.raises(ValueError, match="unknown key\\(s\\) rhat"):
+        write_html_report(
+            tmp_path, title="x", sections={}, convergence=dict(keys, ess_threshold=4, rhat=1)
+        )
+    with pytest.raises(TypeError, match="convergence\\['converged'\\] must be a bool; got str"):
+        write_html_report(
+            tmp_path,
+            title="x",
+            sections={},
+            convergence=dict(keys, converged="yes", ess_threshold=4),
+        )
+    with pytest.raises(TypeError, match="ConvergenceSummary or a ConvergedRun; got int"):
+        write_html_report(tmp_path, title="x", sections={}, convergence=3)
+    with pytest.raises(ValueError, match="'nc' points to 'gone.nc', which does not exist"):
+        write_html_report(tmp_path, title="x", sections={}, links=[("nc", "gone.nc")])
+    with pytest.raises(ValueError, match="inside the report folder by a relative path"):
+        write_html_report(tmp_path, title="x", sections={}, links=[("up", "../x.csv")])
+    with pytest.raises(TypeError, match="a sequence of \\(label, relative_path\\) pairs; got str"):
+        write_html_report(tmp_path, title="x", sections={}, links="a.csv")
+
+
+def test_convergence_banner_of_a_summary_and_nan():
+    from birl.inference.convergence import summarise_convergence
+
+    draws = np.random.default_rng(0).normal(size=(4, 500, 3))
+    summary = summarise_convergence(draws, rhat_max=1.05, ess_min=400)
+    banner = convergence_banner(summary)
+    assert banner["state"] == "ok" and f"{summary.rhat_max:.3f}" in banner["text"]
+    run = types.SimpleNamespace(summary=summary)  # what a ConvergedRun offers
+    assert convergence_banner(run) == banner
+    nan = dict(summary._asdict(), rhat_max=float("nan"))
+    assert convergence_banner(nan)["state"] == "bad"  # a missing R-hat is not a pass
+
+
+def test_template_ships_with_the_package():
+    from importlib.resources import files
+
+    folder = files("birl.reports").joinpath("templates")
+    assert folder.joinpath("report.html.j2").is_file() and folder.joinpath("report.css").is_file()
+    assert column_label("hdi_5%") == "HDI 5%" and column_label("ile_p2 mean") == "ILE (p = 2) mean"
+
+
+def test_reports_cite_no_file_the_package_does_not_ship():
+    root = Path(birl.__file__).parent
+    writers = [*(root / "reports").rglob("*"), root / "demo.py", root / "experiments/table61.py"]
+    cited = [
+        str(p.relative_to(root))
+        for p in writers
+        if p.suffix in (".py", ".j2", ".css") and "DESIGN" in p.read_text(encoding="utf-8")
+    ]
+    assert cited == []
+
+
+def test_diagnostics_table_prints_every_column(rng):
+    table = diagnostics_table({"reward": rng.normal(size=(2, 50, 3))})
+    text = str(table)
+    assert all(col in text for col in DIAGNOSTIC_COLUMNS) and "columns]" not in text
+    assert repr(table) == table.to_string()
+    assert type(table[["chains"]]) is pd.DataFrame  # derived frames are plain
+
+
+# --------------------------------------------------------------------------- posterior
+def _reference_hdi(x, prob):
+    """The narrowest window holding ceil(prob·N) of the sorted draws (hand-rolled)."""
+    x = np.sort(x)
+    k = int(np.floor(prob * len(x)))
+    widths = x[k:] - x[: len(x) - k]
+    i = int(np.argmin(widths))
+    return x[i], x[i + k]
+
+
+def test_state_summary_matches_arviz_and_hand_computed(rng):
+    draws = np.stack([rng.normal(size=(3, 400)), rng.exponential(size=(3, 400))], axis=-1)
+    table = state_summary({"reward": draws}, hdi_prob=0.9)
+    assert list(table.columns) == ["state", "mean", "sd", "hdi_5%", "hdi_95%", "r_hat", "ess_bulk"]
+    flat = draws.reshape(-1, 2)
+    np.testing.assert_allclose(table["mean"], flat.mean(0))
+    np.testing.assert_allclose(table["sd"], flat.std(0, ddof=1))
+    for s in range(2):
+        lo, hi = _reference_hdi(flat[:, s], 0.9)
+        assert table.loc[s, "hdi_5%"] == pytest.approx(lo, abs=1e-12)
+        assert table.loc[s, "hdi_95%"] == pytest.approx(hi, abs=1e-12)
+    assert table.loc[1, "hdi_5%"] < 0.05  # an exponential's HDI starts at its mode, 0
+    az = arviz_io._import_arviz()
+    if arviz_io.arviz_major_version() == 0:
+        ref = az.summary(to_inference_data({"reward": draws}), hdi_prob=0.9)
+        np.testing.assert_allclose(table["r_hat"], ref["r_hat"], atol=0.006)  # az rounds
+        np.testing.assert_allclose(table["ess_bulk"], ref["ess_bulk"], atol=0.6)
+        np.testing.assert_allclose(table["hdi_95%"], ref["hdi_95%"], atol=6e-4)
+    with pytest.raises(ValueError, match="hdi_prob must be a probability in \\(0, 1\\); got 90"):
+        state_summary({"reward": draws}, hdi_prob=90)
+    with pytest.raises(ValueError, match="no posterior variable 'theta'; it has \\['reward'\\]"):
+        state_summary({"reward": draws}, var_name="theta")
+
+
+def test_state_summary_on_the_arviz_1x_path(monkeypatch, rng):
+    arviz_base = pytest.importorskip("arviz_base")
+    arviz_stats = pytest.importorskip("arviz_stats")
+    az1 = types.SimpleNamespace(
+        __version__="1.0.0",
+        from_dict=arviz_base.from_dict,
+        rhat=arviz_stats.rhat,
+        ess=arviz_stats.ess,
+        hdi=arviz_stats.hdi,
+    )
+    draws = rng.normal(size=(2, 300, 3))
+    ref = state_summary({"reward": draws})
+    monkeypatch.setattr(arviz_io, "_import_arviz", lambda: az1)
+    table = state_summary({"reward": draws})
+    np.testing.assert_allclose(table[["hdi_5%", "hdi_95%"]], ref[["hdi_5%", "hdi_95%"]], atol=1e-9)
+    np.testing.assert_allclose(table["r_hat"], ref["r_hat"], rtol=1e-6)
+
+
+def test_worst_states_and_table_blocks(rng):
+    table = pd.DataFrame(
+        {
+            "state": range(5),
+            "mean": 0.0,
+            "sd": 1.0,
+            "hdi_5%": -1.0,
+            "hdi_95%": 1.0,
+            "r_hat": [1.0, 1.3, np.nan, 1.3, 1.1],
+            "ess_bulk": [900.0, 50.0, 0.0, 20.0, 400.0],
+        }
+    )
+    assert list(worst_states(table, 3)["state"]) == [3, 1, 4]
+    assert worst_states(table, 9)["state"].iloc[-1] == 2  # NaN R-hat last
+    (block,) = state_table_blocks(table, full_csv="all.csv", max_rows=2)
+    assert list(block.frame["state"]) == [3, 1] and "2 of 5 states" in block.caption
+    assert "every state is in all.csv" in block.caption and "90% highest-density" in block.caption
+    (block,) = state_table_blocks(table)
+    assert len(block.frame) == 5
+    with pytest.raises(ValueError, match="missing columns \\['r_hat', 'ess_bulk'\\]"):
+        worst_states(table[["state", "mean"]])
+
+
+def test_uncertainty_map_figure(rng, tmp_path):
+    n = 3
+    draws = rng.normal(size=(2, 200, n * n)) * np.arange(1, n * n + 1)
+    fig = uncertainty_map_figure(n, {"reward": draws}, objects=[(2, 2, 1)], path=tmp_path / "u.png")
+    titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
+    assert titles == [
+        "(a) posterior sd",
+        "(b) 90% HDI lower bound",
+        "(c) 90% HDI upper bound",
+        "(d) 90% HDI width",
+    ]
+    summary = state_summary({"reward": draws})
+    sd = np.asarray(fig.axes[0].images[0].get_array())
+    assert sd[2, 1] == pytest.approx(summary.loc[7, "sd"])  # s = y·n + x
+    width = np.asarray(fig.axes[3].images[0].get_array())
+    np.testing.assert_allclose(width.ravel(), summary["hdi_95%"] - summary["hdi_5%"])
+    labels = {ax.get_ylabel() for ax in fig.axes}
+    assert {"sd of the reward", "reward", "width (reward units)"} <= labels  # colour bars
+    assert (tmp_path / "u.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="has 9 states but an 4×4 grid has 16"):
+        uncertainty_map_figure(4, {"reward": draws})
+
+
+def test_reward_map_layout_fits_a_page(rng):
+    n = 3
+    fig = reward_map_figure(
+        n, np.zeros(n * n), rng.normal(size=(2, 20, n * n)), trajectory=[0, 1, 2, 5]
+    )
+    width, height = fig.get_size_inches()
+    assert width <= 12 and height > 6  # four panels: two rows of at most three
+    labels = [ax.get_ylabel() for ax in fig.axes]
+    assert "sd of the reward" in labels and "learned reward" in labels

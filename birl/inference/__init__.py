@@ -42,3 +42,14 @@ def __getattr__(name):
 
         return getattr(trpo, name)
     raise AttributeError(f"module 'birl.inference' has no attribute {name!r}")
+
+
+# Delayed-acceptance PolicyWalk (torch-free: the TRPO stage is reached through its solver).
+from birl.inference.delayed_acceptance import (  # noqa: E402
+    DAInfo,
+    DAState,
+    DelayedAcceptance,
+    delayed_acceptance,
+)
+
+__all__ += ["DAInfo", "DAState", "DelayedAcceptance", "delayed_acceptance"]

@@ -15,8 +15,7 @@ point to the tight tolerance.
 
 Both fits limit BLAS/LAPACK to one thread while they run (with ``threadpoolctl`` when it is
 installed): their matrices are small (``K_uu`` is m × m, m ≈ 64–100), and a multi-threaded
-OpenBLAS spinning against XLA's own threads made one GPIRL evaluation on 2 cores 5–10×
-slower (~70–95 ms against ~13 ms on Levine's Object-World, n = 16).
+OpenBLAS spinning against XLA's own threads made GPIRL several times slower on 2 cores.
 """
 
 from __future__ import annotations

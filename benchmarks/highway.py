@@ -8,8 +8,9 @@
    I-80 file.
 3. BIRL per scenario on the 625-state problem (PolicyWalk with the exact solver): the
    transition model's build time, then for ``--scenarios`` scenarios the wall time of
-   ``fit_scenario`` (compile included) and the proposals/s of the sampling alone (the
-   difference between a run of ``--draws`` and one of 10 draws).
+   ``fit_scenario`` (``--chains`` chains, compile included) and the proposals/s of the
+   sampling alone (the difference between a run of ``--draws`` iterations per chain and one
+   of 12).
 
     .venv/bin/python benchmarks/highway.py [--rows 1000000] [--merges 200] [--scenarios 3]
 """
@@ -30,15 +31,23 @@ import numpy as np  # noqa: E402
 from highway_loader import synthetic_ngsim  # noqa: E402  (benchmarks/ is on sys.path)
 
 from birl.domains.highway import (  # noqa: E402
-    BIRLConfig,
     build_highway_model,
-    fit_scenario,
     scenario_arrays,
     shipped_simulation,
     synthetic_merges,
 )
 from birl.domains.highway_extract import extract_abc  # noqa: E402
 from birl.domains.ngsim import read_ngsim, smooth_kinematics, write_ngsim  # noqa: E402
+from birl.experiments.driving import DrivingBIRLConfig, thinning_for  # noqa: E402
+from birl.experiments.highway import fit_scenario  # noqa: E402
+
+
+def _birl(warmup: int, samples: int, chains: int) -> DrivingBIRLConfig:
+    """``chains`` chains of ``warmup + samples`` iterations, not extended (no convergence
+    rounds: the benchmark times a fixed number of proposals)."""
+    return DrivingBIRLConfig(num_warmup=warmup, num_samples=samples, max_samples=samples,
+                             num_chains=chains, thinning=thinning_for(samples),
+                             predictive_draws=0, progress=False)  # fmt: skip
 
 
 def _timed(label: str, fn, rows: int | None = None):
@@ -56,6 +65,7 @@ def main() -> None:
     ap.add_argument("--merges", type=int, default=200)
     ap.add_argument("--scenarios", type=int, default=3)
     ap.add_argument("--draws", type=int, default=2000)
+    ap.add_argument("--chains", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
@@ -95,14 +105,12 @@ def main() -> None:
     ids = pool.scenarios.sort_values("n_frames", ascending=False)["scenario_id"][: args.scenarios]
     for sid in ids:
         arr, key = scenario_arrays(pool.trajectories, int(sid)), jax.random.key(int(sid))
-        short = partial(
-            fit_scenario, model, arr, key, birl=BIRLConfig(num_warmup=0, num_samples=10)
-        )
-        full = BIRLConfig(num_warmup=300, num_samples=args.draws)
-        (_, demos), t_short = _timed(f"  scenario {sid}: fit_scenario, 10 draws", short)
-        label = f"  scenario {sid}: fit_scenario, 300 + {args.draws} draws"
+        short = partial(fit_scenario, model, arr, key, birl=_birl(0, 12, args.chains))
+        full = _birl(300, args.draws, args.chains)
+        (_, demos), t_short = _timed(f"  scenario {sid}: fit_scenario, 12 draws", short)
+        label = f"  scenario {sid}: fit_scenario, {args.chains} × (300 + {args.draws}) draws"
         (res_fit, _), t_full = _timed(label, partial(fit_scenario, model, arr, key, birl=full))
-        rate = (300 + args.draws - 10) / max(t_full - t_short, 1e-9)
+        rate = args.chains * (300 + args.draws - 12) / max(t_full - t_short, 1e-9)
         print(
             f"    {demos.num_pairs} demonstrations, {rate:,.0f} proposals/s sampling, "
             f"acceptance {res_fit.acceptance_rate:.2f}, solver calls {res_fit.solver_calls}"

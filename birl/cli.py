@@ -6,7 +6,8 @@
     birl simulate-i80 ...             SUMO simulation of the I-80 on-ramp → NGSIM text format
     birl ngsim extract FILE ...       A–B–C merge scenarios from an NGSIM file
     birl highway fit ...              BIRL on the 625-state merge problem, per scenario
-    birl carfollowing fit ...         BIRL car following on the real I-80 pairs
+    birl carfollowing fit ...         car following: fit on training pairs, score test pairs
+    birl carfollowing evaluate DIR    score a saved car-following fit on any pairs file
 
 **Exit status.**
 
@@ -452,37 +453,175 @@ def highway_fit(
     out: Path = typer.Option(Path("runs/highway"), metavar="FOLDER", help="output folder"),
     max_scenarios: int = typer.Option(3, min=1, metavar="N", help="risk-prone scenarios to fit"),
     seed: int = typer.Option(0, metavar="SEED", help="transition estimate and chain seed"),
+    samples: int = typer.Option(
+        1000,
+        min=4,
+        metavar="N",
+        help="iterations per chain of the first round (the chains are extended, doubling, "
+        "until R-hat <= 1.05 and bulk ESS >= 400, or --max-samples)",
+    ),
+    max_samples: int = typer.Option(
+        None, min=4, metavar="N", help="cap on the iterations per chain (default 4 × --samples)"
+    ),
+    warmup: int = typer.Option(200, min=0, metavar="N", help="warm-up iterations per chain"),
+    progress: bool = typer.Option(True, help="show a progress bar while sampling"),
 ):
     """Learn A's reward per risk-prone merge scenario; compare with constant speed/IDM/BC."""
-    from birl.domains.highway import run_highway_demo
+    from birl.experiments.highway import run_highway_demo
 
     if path is not None:
         _check_input_file(path)
     _check_output_folder(out)
-    with _flags(max_scenarios="--max-scenarios", data="--path"):
-        result = run_highway_demo(out, data=path, max_scenarios=max_scenarios, seed=seed)
+    with _flags(
+        max_scenarios="--max-scenarios",
+        data="--path",
+        num_samples="--samples",
+        max_samples="--max-samples",
+        num_warmup="--warmup",
+    ):
+        result = run_highway_demo(
+            out,
+            data=path,
+            max_scenarios=max_scenarios,
+            seed=seed,
+            num_samples=samples,
+            max_samples=max_samples,
+            num_warmup=warmup,
+            progress=progress,
+        )
     print(result["summary"])
     for table in result["tables"][:1]:
         print(table.to_string())
     print(f"figures and tables written to {out}")
 
 
+_PAIRS_HELP = (
+    "a car-following pairs file (.parquet or .csv) in the shipped pairs' schema and units "
+    "(m, m/s, m/s^2), or 'shipped'"
+)
+
+
+def _check_pairs_option(path: Path | None, option: str) -> None:
+    if path is not None and str(path) != "shipped":
+        if not path.exists():
+            raise UsageError(f"{option} {path}: no such file")
+        if path.is_dir():
+            raise UsageError(f"{option} {path} is a folder; expected a pairs file")
+
+
+def _print_carfollowing(result, out: Path) -> None:
+    conv = result.fit.birl.convergence or {}
+    cols = ["method", "mean_rmse_gap_m", "median_rmse_gap_m", "mean_rmse_speed_mps",
+            "collisions", "closer_than_idm", "wilcoxon_p_gap_vs_idm"]  # fmt: skip
+    with_width = result.summary[cols].to_string(index=False, float_format=lambda x: f"{x:.3g}")
+    print(with_width)
+    verdict = "converged" if conv.get("converged") else "NOT CONVERGED"
+    print(
+        f"BIRL chains {verdict}: worst R-hat {conv.get('rhat_max', float('nan')):.3f}, least "
+        f"bulk ESS {conv.get('ess_bulk_min', float('nan')):.0f} ({conv.get('detail', '')})"
+    )
+    print(f"metrics.csv, summary.csv, figures and index.html written to {out}")
+
+
 @cf_app.command("fit")
 def carfollowing_fit(
-    out: Path = typer.Option(Path("runs/carfollowing"), metavar="FOLDER", help="output folder"),
-    seed: int = typer.Option(0, metavar="SEED", help="train/test split and chain seed"),
+    train: Path = typer.Option(
+        None,
+        metavar="PAIRS",
+        help=f"training pairs: {_PAIRS_HELP} (default: the shipped pairs; split by --seed "
+        "when --test is not given)",
+    ),
+    test: Path = typer.Option(
+        None, metavar="PAIRS", help=f"test pairs: {_PAIRS_HELP} (default: the split's rest)"
+    ),
+    out: Path = typer.Option(
+        Path("runs/carfollowing"), metavar="FOLDER", help="output folder (holds the saved fit)"
+    ),
+    seed: int = typer.Option(0, metavar="SEED", help="split, transition, chain and IDM seed"),
     train_fraction: float = typer.Option(
-        0.7, min=0.05, max=0.95, metavar="FRACTION", help="share of the pairs to train on"
+        0.7,
+        min=0.05,
+        max=0.95,
+        metavar="FRACTION",
+        help="share of the pairs to train on when --test is not given",
+    ),
+    samples: int = typer.Option(
+        4000,
+        min=4,
+        metavar="N",
+        help="iterations per chain of the first round (the chains are extended, doubling, "
+        "until R-hat <= 1.05 and bulk ESS >= 400, or --max-samples)",
+    ),
+    max_samples: int = typer.Option(
+        16000, min=4, metavar="N", help="cap on the iterations per chain after warm-up"
+    ),
+    warmup: int = typer.Option(1000, min=0, metavar="N", help="warm-up iterations per chain"),
+    chains: int = typer.Option(4, min=2, metavar="N", help="PolicyWalk chains"),
+    idm_starts: int = typer.Option(
+        6, min=1, metavar="N", help="starts of IDM's trajectory least squares"
+    ),
+    progress: bool = typer.Option(True, help="show a progress bar while sampling"),
+):
+    """Fit BIRL, IDM and behaviour cloning on training pairs; score them on test pairs.
+
+    Bins, transition model, IDM and behaviour cloning are fitted on the training pairs only;
+    the fit is saved in --out (fit.json, fit.npz) for `birl carfollowing evaluate`.
+    """
+    from birl.experiments.carfollowing import run_carfollowing
+    from birl.experiments.driving import DrivingBIRLConfig, thinning_for
+
+    _check_pairs_option(train, "--train")
+    _check_pairs_option(test, "--test")
+    _check_output_folder(out)
+    with _flags(
+        train_fraction="--train-fraction",
+        num_samples="--samples",
+        max_samples="--max-samples",
+        num_warmup="--warmup",
+        num_chains="--chains",
+        num_starts="--idm-starts",
+    ):
+        birl = DrivingBIRLConfig(
+            num_warmup=warmup,
+            num_samples=samples,
+            max_samples=max_samples,
+            num_chains=chains,
+            thinning=thinning_for(samples),
+            progress=progress,
+        )
+        result = run_carfollowing(
+            out,
+            train=train,
+            test=test,
+            seed=seed,
+            train_fraction=train_fraction,
+            birl=birl,
+            idm_starts=idm_starts,
+        )
+    _print_carfollowing(result, out)
+
+
+@cf_app.command("evaluate")
+def carfollowing_evaluate(
+    fit_dir: Path = typer.Argument(
+        ..., metavar="FIT_DIR", help="a folder written by `birl carfollowing fit`"
+    ),
+    pairs: Path = typer.Option(..., metavar="PAIRS", help=f"pairs to score: {_PAIRS_HELP}"),
+    out: Path = typer.Option(
+        Path("runs/carfollowing-evaluate"), metavar="FOLDER", help="output folder"
     ),
 ):
-    """Learn the follower's reward on real I-80 pairs; RMSE against IDM/constant speed/BC."""
-    from birl.domains.carfollowing import run_carfollowing
+    """Score a saved car-following fit on a pairs file (it needs nothing else)."""
+    from birl.experiments.carfollowing import evaluate_carfollowing
 
+    if not fit_dir.is_dir():
+        raise UsageError(
+            f"FIT_DIR {fit_dir} is not a folder; expected a `birl carfollowing fit` --out"
+        )
+    _check_pairs_option(pairs, "--pairs")
     _check_output_folder(out)
-    with _flags(train_fraction="--train-fraction"):
-        result = run_carfollowing(out, seed=seed, train_fraction=train_fraction)
-    print(result.summary.to_string())
-    print(f"figures and tables written to {out}")
+    result = evaluate_carfollowing(fit_dir, pairs, out)
+    _print_carfollowing(result, out)
 
 
 def main(argv=None) -> None:

@@ -7,14 +7,15 @@ import pandas as pd
 import pytest
 
 from birl.domains.carfollowing import (
-    BIRL_METHODS,
     CF_BINNING,
-    BIRLConfig,
+    PAIRS_COLUMNS,
     CarFollowingConfig,
     build_carfollowing_model,
+    check_pairs,
+    fit_binning,
     load_segments,
     optimal_q_numpy,
-    run_carfollowing,
+    read_pairs_file,
     segment_demonstrations,
     split_pairs,
 )
@@ -28,6 +29,7 @@ from birl.domains.idm import (
     evaluate_followers,
     idm_acceleration,
     idm_controller,
+    idm_starts,
     kinematic_step,
     rollout,
 )
@@ -243,34 +245,223 @@ def test_evaluate_followers_on_exact_idm_data():
     assert m.loc[("y", "constant speed"), "min_gap_m"] == pytest.approx(25.0 - 3.0 * 14.9)
 
 
-@pytest.mark.slow
-def test_run_carfollowing_on_a_few_real_pairs(tmp_path, segments):
-    keep = sorted(segments["pair_id"].unique())[:8]
-    pairs = segments.loc[segments["pair_id"].isin(keep)].drop(columns=["segment_id", "gap", "dv"])
-    res = run_carfollowing(
-        tmp_path,
-        seed=1,
-        train_fraction=0.5,
-        pairs=pairs,
-        figure_pairs=2,
-        birl=BIRLConfig(num_warmup=50, num_samples=200),
+def test_multi_start_calibration_keeps_the_best_start_inside_the_box():
+    true = IDMParams(v0=20.0, T=1.2, s0=3.0, a=1.5, b=2.0)
+    t = np.arange(150) * 0.1
+    ep = idm_episode(true, 12 + 3 * np.sin(t / 2), 20.0, 10.0)
+    lo, hi = IDMParams.physical_bounds("m")
+    one = calibrate_idm([ep], units="m", max_nfev=8, bounds=(lo, hi))
+    many = calibrate_idm([ep], units="m", max_nfev=8, bounds=(lo, hi), num_starts=3, seed=1)
+    assert len(many.starts) == 3 and many.cost <= one.cost + 1e-12
+    assert many.cost == pytest.approx(min(c for _, _, c in many.starts))
+    x = many.params.as_array()
+    assert np.all(x >= lo) and np.all(x <= hi)
+    np.testing.assert_array_equal(many.starts[0][0], one.starts[0][0])  # x0 is the first start
+    pts = idm_starts(IDMParams.default().as_array(), lo, hi, 5, seed=0)
+    assert pts.shape == (5, 5) and np.all(pts > lo) and np.all(pts < hi)
+    # Latin hypercube: the 4 drawn starts fall in 4 different quarters of each coordinate
+    strata = np.floor((pts[1:] - lo) / (hi - lo) * 4)
+    assert all(len(set(strata[:, j])) == 4 for j in range(5))
+    with pytest.raises(ValueError, match="num_starts must be >= 1"):
+        idm_starts(pts[0], lo, hi, 0)
+
+
+# --------------------------------------------------------------------------- the pairs' schema
+
+
+def few_pairs(n: int = 6, seconds: float = 20.0) -> pd.DataFrame:
+    """The first ``n`` shipped pairs (sorted ids), each cut to its first ``seconds``."""
+    pairs = read_pairs_file()
+    keep = sorted(pairs["pair_id"].unique())[:n]
+    out = pairs.loc[pairs["pair_id"].isin(keep) & (pairs["time"] < seconds)]
+    return out.reset_index(drop=True)
+
+
+def test_check_pairs_accepts_the_shipped_file():
+    pairs = read_pairs_file()
+    assert pairs["pair_id"].nunique() == 100
+    assert pairs["frame_id"].dtype == np.int64
+    assert read_pairs_file("shipped").shape == pairs.shape
+
+
+@pytest.mark.parametrize("column", ["v_vel", "preceding_local_y", "time"])
+def test_a_missing_column_is_named(tmp_path, column):
+    path = tmp_path / "pairs.parquet"
+    few_pairs(2).drop(columns=[column]).to_parquet(path)
+    with pytest.raises(ValueError, match=rf"pairs.parquet: missing columns \['{column}'\]"):
+        read_pairs_file(path)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(v_vel=3.6), r"columns v_vel and local_y disagree: .* is 0.27.*v_vel looks like km/h"),
+        (dict(preceding_vel=1 / 0.3048), r"columns preceding_vel and preceding_local_y .*ft/s"),
+        (dict(v_acc=1 / 0.3048), r"column v_acc looks like ft/s\^2 .* expected m/s\^2"),
+        (dict(preceding_length=1 / 0.3048), r"column preceding_length looks like ft .* median"),
+        (dict(local_y=1 / 0.3048), r"columns v_vel and local_y disagree: .* is 3.28.*local_y"),
+        (dict(v_vel=0.5), r"columns v_vel and local_y disagree"),
+    ],
+)
+def test_mis_unitted_columns_are_refused(tmp_path, change, message):
+    df = few_pairs(3)
+    for c, f in change.items():
+        df[c] = df[c] * f
+    path = tmp_path / "bad.csv"
+    df.to_csv(path, index=False)
+    with pytest.raises(ValueError, match=rf"bad.csv: {message}"):
+        read_pairs_file(path)
+
+
+def test_other_bad_pairs_files(tmp_path):
+    df = few_pairs(2)
+    df.loc[3, "v_acc"] = np.nan
+    with pytest.raises(
+        ValueError, match=r"t.parquet: column v_acc row 3 is nan; expected a finite"
+    ):
+        check_pairs(df, "t.parquet")
+    with pytest.raises(ValueError, match="no rows"):
+        check_pairs(few_pairs(2).iloc[:0], "empty")
+    (tmp_path / "pairs.txt").write_text("x")
+    with pytest.raises(ValueError, match=r"unknown format '.txt'; expected .parquet or .csv"):
+        read_pairs_file(tmp_path / "pairs.txt")
+    with pytest.raises(FileNotFoundError, match="no such pairs file"):
+        read_pairs_file(tmp_path / "none.parquet")
+    assert set(PAIRS_COLUMNS) <= set(few_pairs(1).columns)
+    # every length and speed in ft: consistent with each other, too large for m/s
+    pairs = read_pairs_file()
+    ft = pairs.assign(**{c: pairs[c] / 0.3048 for c in ("local_y", "preceding_local_y", "v_vel")})
+    with pytest.raises(ValueError, match=r"ft: column v_vel looks like ft/s .* is 5\d\.\d; "):
+        check_pairs(ft, "ft")
+
+
+def test_bins_are_fitted_on_the_given_frames():
+    seg = load_segments(few_pairs(4))
+    b = fit_binning(seg)
+    assert b.sizes == (6, 5, 4) and b.num_states == 120
+    np.testing.assert_allclose(
+        b.edges[0], np.round(np.quantile(seg["gap"], np.arange(1, 6) / 6), 3)
     )
-    assert len(res.train_ids) == 4 and len(res.test_ids) == 4
-    assert set(res.summary["method"]) == {
-        *BIRL_METHODS.values(),
-        "IDM (calibrated on train)",
-        "constant speed",
-        "behaviour cloning",
-    }
-    assert res.metrics["rmse_gap_m"].notna().all() and len(res.metrics) == 5 * 4
-    assert all(p.exists() for p in res.figures)
-    assert res.fit.draws.shape == (1, 200, 120) and res.timings["total_s"] > 0
-    again = run_carfollowing(
-        tmp_path / "b",
-        seed=1,
-        train_fraction=0.5,
-        pairs=pairs,
-        figure_pairs=1,
-        birl=BIRLConfig(num_warmup=50, num_samples=200),
+    counts = np.bincount(np.digitize(seg["gap"], b.edges[0]), minlength=6)
+    assert counts.min() > 0.8 * len(seg) / 6  # equal-count bins
+    other = fit_binning(load_segments(few_pairs(8)))
+    assert other.edges != b.edges
+
+
+def test_summary_pairs_each_method_with_idm():
+    from scipy.stats import wilcoxon
+
+    from birl.experiments.carfollowing import IDM_METHOD, summarise_metrics
+
+    idm = [1.0, 2.0, 3.0, 4.0, 5.0]
+    birl = [0.5, 2.5, 2.0, 3.0, 4.0]
+    rows = [
+        dict(method=m, segment_id=f"s{i}", rmse_gap_m=g, rmse_speed_mps=0.1 * g, collision=c)
+        for m, gs in (("BIRL (Boltzmann mean)", birl), (IDM_METHOD, idm))
+        for i, (g, c) in enumerate(zip(gs, [False, True, False, False, False]))
+    ]
+    s = summarise_metrics(pd.DataFrame(rows)).set_index("method")
+    assert s.loc["BIRL (Boltzmann mean)", "mean_rmse_gap_m"] == pytest.approx(np.mean(birl))
+    assert s.loc[IDM_METHOD, "median_rmse_gap_m"] == 3.0
+    assert s.loc["BIRL (Boltzmann mean)", "closer_than_idm"] == 4
+    assert s.loc["BIRL (Boltzmann mean)", "collisions"] == 1
+    p = wilcoxon(np.subtract(birl, idm)).pvalue
+    assert s.loc["BIRL (Boltzmann mean)", "wilcoxon_p_gap_vs_idm"] == pytest.approx(p)
+    assert np.isnan(s.loc[IDM_METHOD, "wilcoxon_p_gap_vs_idm"])
+
+
+# --------------------------------------------------------------------------- fit, save, evaluate
+
+TINY = dict(num_warmup=20, num_samples=40, max_samples=40, thinning=10)  # as the CLI call below
+
+
+@pytest.fixture(scope="module")
+def cli_fit(tmp_path_factory):
+    """`birl carfollowing fit --train --test` on 3 + 3 short pairs with tiny chains."""
+    from birl.cli import main
+
+    d = tmp_path_factory.mktemp("cf")
+    df = few_pairs(6)
+    ids = sorted(df["pair_id"].unique())
+    train, test = d / "train.parquet", d / "test.csv"
+    df.loc[df["pair_id"].isin(ids[:3])].to_parquet(train)
+    df.loc[df["pair_id"].isin(ids[3:])].to_csv(test, index=False)
+    argv = ["carfollowing", "fit", "--train", str(train), "--test", str(test), "--out",
+            str(d / "fit"), "--samples", "40", "--max-samples", "40", "--warmup", "20",
+            "--idm-starts", "2", "--seed", "3", "--no-progress"]  # fmt: skip
+    main(argv)  # the chains' NotConvergedWarning is printed as one "warning:" line
+    return d, train, test
+
+
+def test_cli_fit_writes_the_named_files(cli_fit):
+    d, _, _ = cli_fit
+    out = d / "fit"
+    for name in ("metrics.csv", "summary.csv", "index.html", "fit.json", "fit.npz",
+                 "carfollowing_spacing.png", "carfollowing_reward.png"):  # fmt: skip
+        assert (out / name).is_file(), name
+    m = pd.read_csv(out / "metrics.csv")
+    assert list(m.columns[:5]) == ["method", "segment_id", "rmse_gap_m", "rmse_speed_mps",
+                                   "collision"]  # fmt: skip
+    assert m["segment_id"].nunique() == 3 and len(m) == 3 * 6
+    s = pd.read_csv(out / "summary.csv")
+    assert {"mean_rmse_gap_m", "median_rmse_gap_m", "collisions", "wilcoxon_p_gap_vs_idm"} <= set(
+        s.columns
     )
-    pd.testing.assert_frame_equal(again.metrics, res.metrics)
+    assert "IDM (calibrated on train)" in set(s["method"]) and len(s) == 6
+    page = (out / "index.html").read_text()
+    assert "NOT converge" in page or "NOT CONVERGED" in page
+
+
+def test_no_test_pair_enters_the_fit(cli_fit, tmp_path):
+    """The test pairs perturbed (speeds, positions, accelerations): the saved fit is identical
+    byte for byte; only the scores change."""
+    from birl.experiments.carfollowing import run_carfollowing
+    from birl.experiments.driving import DrivingBIRLConfig
+
+    d, train, test = cli_fit
+    bad = pd.read_csv(test)
+    rng = np.random.default_rng(0)
+    bad["v_vel"] = bad["v_vel"] * 1.05
+    bad["local_y"] = bad["local_y"] + rng.normal(0, 0.5, len(bad))
+    bad["preceding_acc"] = -bad["preceding_acc"]
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):
+        res = run_carfollowing(tmp_path / "again", train=train, test=bad, seed=3, idm_starts=2,
+                               birl=DrivingBIRLConfig(**TINY, progress=False))  # fmt: skip
+    assert (tmp_path / "again" / "fit.json").read_text() == (d / "fit" / "fit.json").read_text()
+    with np.load(d / "fit" / "fit.npz") as a, np.load(tmp_path / "again" / "fit.npz") as b:
+        assert sorted(a.files) == sorted(b.files)
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    before = pd.read_csv(d / "fit" / "metrics.csv")
+    assert not np.allclose(res.metrics["rmse_gap_m"], before["rmse_gap_m"])
+
+
+def test_evaluate_reproduces_the_fits_test_metrics(cli_fit, capsys):
+    from birl.cli import main
+
+    d, _, test = cli_fit
+    main(["carfollowing", "evaluate", str(d / "fit"), "--pairs", str(test), "--out",
+          str(d / "eval")])  # fmt: skip
+    assert "metrics.csv, summary.csv" in capsys.readouterr().out
+    for name in ("metrics.csv", "summary.csv"):
+        pd.testing.assert_frame_equal(pd.read_csv(d / "eval" / name), pd.read_csv(d / "fit" / name))
+    assert (d / "eval" / "index.html").is_file()
+
+
+def test_evaluate_errors(cli_fit, tmp_path, capsys):
+    from birl.cli import main
+
+    d, _, test = cli_fit
+    with pytest.raises(SystemExit) as e:
+        main(["carfollowing", "evaluate", str(tmp_path), "--pairs", str(test), "--out",
+              str(tmp_path / "o")])  # fmt: skip
+    assert e.value.code == 2
+    assert "holds no saved car-following fit" in capsys.readouterr().err
+    df = pd.read_csv(test).drop(columns=["preceding_vel"])
+    df.to_csv(tmp_path / "p.csv", index=False)
+    with pytest.raises(SystemExit) as e:
+        main(["carfollowing", "evaluate", str(d / "fit"), "--pairs", str(tmp_path / "p.csv"),
+              "--out", str(tmp_path / "o")])  # fmt: skip
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "p.csv: missing columns ['preceding_vel']" in err

@@ -8,16 +8,11 @@ import pandas as pd
 import pytest
 
 from birl.domains.highway import (
-    BIRL_METHODS,
     HIGHWAY_BINNING,
     BinnedKinematicSimulator,
-    BIRLConfig,
     HighwayConfig,
     build_highway_model,
-    evaluate_scenario,
-    fit_scenario,
     merge_episode,
-    run_highway_demo,
     scenario_arrays,
     scenario_demonstrations,
     synthetic_merges,
@@ -25,6 +20,8 @@ from birl.domains.highway import (
 from birl.domains.highway_extract import extract_abc
 from birl.domains.idm import BehaviourCloning, Binning
 from birl.domains.ngsim import read_ngsim, smooth_kinematics, write_ngsim
+from birl.experiments.driving import BIRL_METHODS, BIRLFit, DrivingBIRLConfig
+from birl.experiments.highway import evaluate_scenario, fit_scenario, run_highway_demo
 from birl.models import ActionSpace, MonteCarloTransitionModel
 from birl.reports import highway_figures as hf
 
@@ -266,8 +263,6 @@ def test_driving_with_zero_actions_is_constant_speed(merges):
     """A policy of zero acceleration everywhere drives A as the constant-speed baseline does:
     ``y₀ + v₀·t``; the errors are those of that trajectory."""
     arr = scenario_arrays(merges.trajectories, 0)
-    from birl.domains.carfollowing import BIRLFit
-
     zero = np.zeros(625)
     fit = BIRLFit(
         draws=zero[None, None],
@@ -286,7 +281,8 @@ def test_driving_with_zero_actions_is_constant_speed(merges):
     np.testing.assert_allclose(res.y["constant speed"], arr["y_A"][0] + arr["v_A"][0] * t)
     m = res.metrics.set_index("method")
     err = res.y["constant speed"] - arr["y_A"]
-    for name in BIRL_METHODS.values():  # action 0 everywhere
+    assert "predictive" not in fit.kinds and BIRL_METHODS["predictive"] not in res.y
+    for name in (BIRL_METHODS[k] for k in fit.kinds):  # action 0 everywhere
         np.testing.assert_allclose(res.y[name], res.y["constant speed"])
         assert m.loc[name, "rmse_y_ft"] == pytest.approx(m.loc["constant speed", "rmse_y_ft"])
         assert m.loc[name, "final_error_y_ft"] == pytest.approx(err[-1])
@@ -302,12 +298,16 @@ def test_end_to_end_fit_is_deterministic(merges):
     cfg = small_config()
     model = build_highway_model(merges.trajectories, config=cfg, rng=np.random.default_rng(0))
     arr = scenario_arrays(merges.trajectories, 0)
-    birl = BIRLConfig(num_warmup=20, num_samples=60, alpha=5.0, step_size=0.25)
+    birl = DrivingBIRLConfig(num_warmup=20, num_samples=60, max_samples=60, thinning=6,
+                             alpha=5.0, step_size=0.25, predictive_draws=5,
+                             progress=False)  # fmt: skip
     f1, demos = fit_scenario(model, arr, jax.random.key(7), birl=birl)
     f2, _ = fit_scenario(model, arr, jax.random.key(7), birl=birl)
-    assert f1.draws.shape == (1, 60, 16)
+    assert f1.draws.shape == (4, 10, 16)
+    assert set(f1.convergence) >= {"converged", "rhat_max", "ess_bulk_min", "detail"}
     np.testing.assert_array_equal(f1.draws, f2.draws)
     np.testing.assert_array_equal(f1.policy, f2.policy)
+    np.testing.assert_array_equal(f1.predictive_action, f2.predictive_action)
     np.testing.assert_allclose(f1.action, np.asarray(model.problem.means)[f1.policy])
     assert f1.wall_s > 0 and 0 <= f1.acceptance_rate <= 1
     bc = BehaviourCloning.fit(demos.states, demos.actions, num_states=16)
@@ -316,7 +316,7 @@ def test_end_to_end_fit_is_deterministic(merges):
         *BIRL_METHODS.values(),
         "constant speed",
         "behaviour cloning",
-    }
+    }  # the posterior predictive policy included
     assert np.all(np.isfinite(res.metrics["rmse_y_ft"]))
 
 
@@ -331,8 +331,10 @@ def test_highway_demo_on_an_ngsim_file(tmp_path, rng):
         max_scenarios=1,
         seed=0,
         num_samples=200,
+        max_samples=200,
         num_warmup=50,
         config=HighwayConfig(num_candidates=7, samples_per_candidate=30),
+        progress=False,
     )
     assert len(out["figures"]) == 3 and all(p.exists() for p in out["figures"])
     rmse = out["rmse"]
@@ -342,7 +344,9 @@ def test_highway_demo_on_an_ngsim_file(tmp_path, rng):
         "IDM (leave-one-out)",
         "behaviour cloning",
     }
-    assert len(rmse) == 5 and rmse["rmse_y_ft"].notna().all()
+    assert len(rmse) == 6 and rmse["rmse_y_ft"].notna().all()
+    assert {"converged", "rhat_max", "ess_bulk_min"} <= set(out["fits"].columns)
+    assert "R-hat" in out["summary"]
     abc = extract_abc(read_ngsim(path))
     pool = abc.risk_prone if abc.scenarios["risk_prone"].any() else abc
     # leave-one-out: IDM calibrated on every other scenario of the pool

@@ -1,84 +1,66 @@
-"""Car following on the real NGSIM I-80 pairs, learned by BIRL (DESIGN §6.4).
+"""Car following on real NGSIM I-80 pairs: the data, its checks and the lifted MDP (DESIGN §6.4).
 
-The follower of each shipped leader–follower pair (:func:`birl.domains.ngsim.read_pairs`,
-metric units: m, m/s, m/s²) is the expert. This module also holds the two pieces the merge
-domain (:mod:`birl.domains.highway`) reuses, car following being the A–C half of the merge
-model: the data-conditioned kinematic simulator (:class:`BinnedKinematicSimulator`) and BIRL
-fitting (:func:`fit_birl`).
+The follower of each leader–follower pair (the shipped file,
+:func:`birl.domains.ngsim.read_pairs`, or any file in its schema, :func:`read_pairs_file`;
+metric units: m, m/s, m/s²) is the expert. This module also holds the data-conditioned
+kinematic simulator (:class:`BinnedKinematicSimulator`) that the merge domain
+(:mod:`birl.domains.highway`) reuses, car following being the A–C half of the merge model.
+The BIRL fit, the evaluation and the reports are experiments:
+:mod:`birl.experiments.carfollowing`. This module imports :mod:`birl.models` and other
+domain modules only.
 
-**Segments.** A pair whose frames have a hole (``df.attrs["frame_gaps"]``: in the shipped file
-398-390 misses 86 frames, 1175-1167 misses 60) is **split** at the hole into segments
-``"<pair>#0"``, ``"<pair>#1"``; segments shorter than ``min_segment_s`` (10 s) are dropped.
-Pairs (not segments) are split into train and test sets by a seeded permutation.
+**Schema** (:data:`PAIRS_COLUMNS`, :func:`check_pairs`): ``pair_id``, ``frame_id``, ``time``
+(s), ``local_y``, ``preceding_local_y``, ``preceding_length`` (m), ``v_vel``,
+``preceding_vel`` (m/s), ``v_acc``, ``preceding_acc`` (m/s²); a file whose speeds, lengths or
+accelerations look like ft or km/h is refused with the column, what was received and what
+was expected.
 
-**States** (:data:`CF_BINNING`, metres): net gap ``s = y_lead − len_lead − y`` with edges
-7, 10, 13, 17, 22 m (6 bins; the shipped gaps have quartiles 8.9, 12.8, 18.7 m), relative
-speed ``Δv = v − v_lead`` with edges −1.5, −0.5, 0.5, 1.5 m/s (5 bins), own speed ``v`` with
-edges 6, 9, 12 m/s (4 bins): ``s = 20·gap + 4·Δv + v``, 120 states (``np.digitize``
-semantics, left-closed bins). Outer limits for uniform draws: gap 0.5–40 m, Δv ±5 m/s, v 0–20.
+**Segments.** A pair whose frames have a hole (in the shipped file 398-390 misses 86 frames,
+1175-1167 misses 60) is **split** at the hole into segments ``"<pair>#0"``, ``"<pair>#1"``;
+segments shorter than ``min_segment_s`` (10 s) are dropped. Pairs (not segments) are split
+into train and test sets by a seeded permutation (:func:`split_pairs`).
+
+**States**: net gap ``s = y_lead − len_lead − y`` (6 bins), relative speed
+``Δv = v − v_lead`` (5 bins), own speed ``v`` (4 bins): ``s = 20·gap + 4·Δv + v``, 120 states
+(``np.digitize`` semantics, left-closed bins). The edges are fitted on the training frames
+(:func:`fit_binning`: equal-count bins of each variable); :data:`CF_BINNING` is a fixed
+alternative (gap 7, 10, 13, 17, 22 m; Δv ±0.5, ±1.5 m/s; v 6, 9, 12 m/s).
 
 **Action**: the follower's acceleration in ±3.414 m/s² (NGSIM's ±11.2 ft/s²), K = 15 candidate
-means on the grid, σ = 0.25 m/s² (≈ 0.8 ft/s², as in the merge problem). **Transition**: over
-Δt = 1 s the follower moves with the sampled acceleration and the leader keeps its speed
-(or its observed acceleration), from a data frame of the bin (:class:`BinnedKinematicSimulator`).
-**Demonstrations**: every Δt along each training segment, the state and the follower's
-acceleration (the file's ``v_acc``) averaged over the step, clipped.
-
-**Evaluation** on the test segments: the leader replayed, the follower started at its real
-first frame and driven by the policy learned for the posterior-mean reward ``R_bar`` (held for Δt,
-integrated at 0.1 s), in two ways (:data:`BIRL_METHODS`): the mean of its Boltzmann candidate
-distribution ``Σ_k softmax_k(αQ*(s, ·; R_bar))μ_k`` and the mean of its optimal candidate;
-spacing (net gap) and speed RMSE per segment against IDM calibrated on the training segments,
-constant speed and behaviour cloning (per-state mean acceleration of the training
-demonstrations).
+means on the grid, σ = 0.25 m/s². **Transition**: over Δt = 1 s the follower moves with the
+sampled acceleration and the leader keeps its speed (or its observed acceleration), from a
+data frame of the bin (:class:`BinnedKinematicSimulator`). **Demonstrations**: every Δt along
+each training segment, the state and the follower's acceleration (``v_acc``) averaged over the
+step, clipped.
 """
 
 from __future__ import annotations
 
-import time
-from collections.abc import Mapping
-from dataclasses import dataclass, field
-from functools import partial
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from birl.domains.idm import (
-    A_MAX_M,
-    BehaviourCloning,
-    Binning,
-    FollowEpisode,
-    IDMFit,
-    calibrate_idm,
-    constant_speed_controller,
-    evaluate_followers,
-    idm_controller,
-    kinematic_step,
-)
-from birl.models import ActionSpace, Demonstrations, MonteCarloTransitionModel, Problem
+from birl.domains.idm import A_MAX_M, Binning, FollowEpisode, kinematic_step
+from birl.models import ActionSpace, Demonstrations, MonteCarloTransitionModel
 
 __all__ = [
-    "BIRL_METHODS",
     "CF_BINNING",
-    "BIRLConfig",
-    "BIRLFit",
+    "PAIRS_COLUMNS",
     "BinnedKinematicSimulator",
     "CarFollowingConfig",
-    "CarFollowingResult",
     "build_carfollowing_model",
+    "check_pairs",
     "check_step",
-    "fit_birl",
-    "optimal_q_numpy",
+    "fit_binning",
     "load_segments",
+    "optimal_q_numpy",
+    "read_pairs_file",
     "segment_demonstrations",
     "segment_episodes",
     "split_pairs",
-    "run_carfollowing",
 ]
-
-BIRL_METHODS = {"boltzmann": "BIRL (Boltzmann mean)", "optimal": "BIRL (optimal candidate)"}
-"""Names of the two ways a learned policy drives (:meth:`BIRLFit.actions`)."""
 
 # ----------------------------------------------------------------------------- simulator
 
@@ -167,34 +149,6 @@ class BinnedKinematicSimulator:
         return self.binning.index(self.step(x, spd, acc, np.asarray(actions, dtype=float)))
 
 
-@dataclass(frozen=True, kw_only=True)
-class BIRLConfig:
-    """PolicyWalk settings (ExactSolver; uniform prior on ``[−r_max, r_max]^S``)."""
-
-    num_warmup: int = 500
-    num_samples: int = 2000
-    num_chains: int = 1
-    alpha: float = 10.0
-    """The expert's rationality α."""
-    step_size: float = 0.05
-    """Lattice step δ (divides ``r_max``)."""
-    r_max: float = 1.0
-    prior: str = "uniform"
-    max_switches: int = 128
-    """:class:`~birl.inference.ExactSolver`'s greedy switches per re-solve before it falls back
-    to policy iteration (a fallback re-inverts ``I − γT_π``: with 625 states it costs more than
-    a hundred switches)."""
-    init_steps: int | None = 2
-    """Chains start at ``R = δ·k`` with ``k`` uniform on ``{−m, …, m}``, ``m = init_steps``:
-    near the uniform prior's mean 0, where a state the demonstrations say nothing about keeps
-    its reward on average, yet without the exact ties of ``R = 0`` (which make every proposal
-    re-route the whole policy). ``None``: PolicyWalk's default, uniform on the whole box."""
-
-    def __post_init__(self):
-        if self.init_steps is not None and int(self.init_steps) < 0:
-            raise ValueError(f"init_steps must be >= 0 or None; got {self.init_steps}")
-
-
 def optimal_q_numpy(transition, gamma: float, reward, *, tol: float = 1e-10, max_iter=1000):
     """``Q*(s, k) = R(s) + γ Σ_s' T[s, k, s'] V*(s')`` by policy iteration in float64 numpy.
 
@@ -214,120 +168,6 @@ def optimal_q_numpy(transition, gamma: float, reward, *, tol: float = 1e-10, max
             return q
         policy = np.where(switch, q.argmax(1), policy)
     raise RuntimeError(f"policy iteration did not converge in {max_iter} iterations")
-
-
-@dataclass(frozen=True, eq=False)
-class BIRLFit:
-    """A PolicyWalk posterior and the policy it implies."""
-
-    draws: np.ndarray
-    """(chain, draw, S) reward draws (every iteration, accepted or repeated)."""
-    reward_mean: np.ndarray
-    """(S,) posterior mean."""
-    reward_std: np.ndarray
-    """(S,) posterior standard deviation."""
-    q: np.ndarray
-    """(S, K) ``Q*`` for the posterior-mean reward."""
-    policy: np.ndarray
-    """(S,) optimal candidate for the posterior-mean reward."""
-    action: np.ndarray
-    """(S,) ``μ_{π(s)}``: the mean of that candidate (the action used to drive)."""
-    boltzmann_action: np.ndarray
-    """(S,) ``Σ_k softmax_k(α Q*(s, ·)) μ_k``."""
-    sample_stats: dict
-    """Recorded fields, arrays (chain, draw)."""
-    wall_s: float
-    """Sampling wall time, compile included (s)."""
-    alpha: float
-
-    def actions(self, kind: str = "boltzmann") -> np.ndarray:
-        """Action per state (S,): ``"boltzmann"`` the mean ``Σ_k softmax_k(αQ*)μ_k`` of the
-        learned policy's candidate distribution, ``"optimal"`` the optimal candidate's mean."""
-        if kind not in BIRL_METHODS:
-            raise ValueError(f"kind must be one of {tuple(BIRL_METHODS)}; got {kind!r}")
-        return self.boltzmann_action if kind == "boltzmann" else self.action
-
-    @property
-    def acceptance_rate(self) -> float:
-        return float(np.mean(self.sample_stats["is_accepted"]))
-
-    @property
-    def solver_calls(self) -> int:
-        return int(np.sum(self.sample_stats["num_solver_calls"][:, -1]))
-
-    def inference_data(self, demos: Demonstrations | None = None):
-        """ArviZ object of the run (:func:`birl.reports.to_inference_data`)."""
-        from birl.reports import to_inference_data
-
-        return to_inference_data({"reward": self.draws}, sample_stats=self.sample_stats,
-                                 demos=demos)  # fmt: skip
-
-
-def fit_birl(problem: Problem, demos: Demonstrations, rng_key, *,
-             config: BIRLConfig | None = None) -> BIRLFit:  # fmt: skip
-    """BIRL by PolicyWalk with the exact solver; deterministic for a given ``rng_key``.
-
-    Runs ``numpyro.infer.MCMC(PolicyWalk(birl_model, ExactSolver(max_switches=...)))``
-    (sequential chains, no progress bar, uniform prior on ``[−r_max, r_max]^S``, lattice step
-    ``δ``, chains started near 0: :attr:`BIRLConfig.init_steps`), then solves the MDP for the
-    posterior-mean reward ``R̄`` (float64 policy iteration, :func:`optimal_q_numpy`).
-
-    Parameters
-    ----------
-    problem : Problem
-        A continuous-action lifted MDP (S states, K candidates).
-    demos : Demonstrations
-    rng_key : jax PRNG key
-    config : BIRLConfig, optional
-
-    Returns
-    -------
-    BIRLFit
-        Draws (chain, draw, S), ``R̄`` and its std, ``Q*(·, ·; R̄)`` (S, K), the optimal
-        candidates, the two action maps (:meth:`BIRLFit.actions`), the sample stats and the
-        wall time (compile included).
-    """
-    import jax
-    import jax.numpy as jnp
-    from numpyro.infer import MCMC
-
-    from birl.inference import ExactSolver, PolicyWalk
-    from birl.models import birl_model
-
-    config = BIRLConfig() if config is None else config
-    if not problem.is_continuous:
-        raise ValueError("fit_birl needs a continuous-action problem (candidate means)")
-    solver = ExactSolver(max_switches=config.max_switches)
-    kernel = PolicyWalk(birl_model, solver=solver, step_size=config.step_size)
-    mcmc = MCMC(kernel, num_warmup=config.num_warmup, num_samples=config.num_samples,
-                num_chains=config.num_chains, chain_method="sequential",
-                progress_bar=False)  # fmt: skip
-    init = None
-    if config.init_steps is not None:
-        rng_key, k_init = jax.random.split(rng_key)
-        shape = (config.num_chains,) * (config.num_chains > 1) + (problem.num_states,)
-        m = min(int(config.init_steps), int(round(config.r_max / config.step_size)))
-        lattice = jax.random.randint(k_init, shape, -m, m + 1)
-        init = {"reward": config.step_size * lattice.astype(problem.transition.dtype)}
-    # q_values is a placeholder that PolicyWalk replaces by its cached policy's values at every
-    # evaluation; passing it spares the model a policy iteration when the kernel traces it.
-    q0 = jnp.zeros((problem.num_states, problem.num_actions), problem.transition.dtype)
-    t0 = time.perf_counter()
-    mcmc.run(rng_key, problem, demos, init_params=init, prior=config.prior, r_max=config.r_max,
-             alpha=config.alpha, q_values=q0)  # fmt: skip
-    draws = np.asarray(jax.block_until_ready(mcmc.get_samples(group_by_chain=True)["reward"]))
-    wall = time.perf_counter() - t0
-    stats = {k: np.asarray(v) for k, v in mcmc.get_extra_fields(group_by_chain=True).items()}
-    flat = draws.reshape(-1, draws.shape[-1])
-    mean = flat.mean(0)
-    q = optimal_q_numpy(np.asarray(problem.transition, float), problem.gamma, mean)
-    means = np.asarray(problem.means, dtype=float)
-    z = config.alpha * (q - q.max(1, keepdims=True))
-    p = np.exp(z) / np.exp(z).sum(1, keepdims=True)
-    policy = q.argmax(1)
-    return BIRLFit(draws=draws, reward_mean=mean, reward_std=flat.std(0), q=q, policy=policy,
-                   action=means[policy], boltzmann_action=p @ means, sample_stats=stats,
-                   wall_s=wall, alpha=config.alpha)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- the problem
@@ -356,6 +196,10 @@ class CarFollowingConfig:
     """The car-following problem's modelling choices (module docstring)."""
 
     binning: Binning = CF_BINNING
+    """The state bins (used as they are when ``fit_bins`` is false)."""
+    fit_bins: bool = True
+    """The experiment driver replaces ``binning`` by :func:`fit_binning` of the training
+    frames (equal-count bins); false: ``binning`` as given."""
     decision_s: float = 1.0
     """Decision step Δt (s), a multiple of the 0.1 s frame."""
     num_candidates: int = 15
@@ -413,6 +257,145 @@ def load_segments(pairs: pd.DataFrame | None = None, *, min_segment_s: float = 1
     df = df.loc[length >= min_segment_s].reset_index(drop=True)
     df.attrs["split_pairs"], df.attrs["dropped"] = split, dropped
     return df
+
+
+PAIRS_COLUMNS = {
+    "pair_id": "-", "frame_id": "frame (0.1 s)", "time": "s", "local_y": "m",
+    "preceding_local_y": "m", "preceding_length": "m", "v_vel": "m/s", "preceding_vel": "m/s",
+    "v_acc": "m/s^2", "preceding_acc": "m/s^2",
+}  # fmt: skip
+"""The columns a car-following pairs file needs, with their units (the shipped file's)."""
+
+# (column, statistic, upper bound in the expected unit, what a larger value suggests)
+_UNIT_CHECKS = (
+    ("v_vel", 0.99, 45.0, "ft/s (× 3.28) or km/h (× 3.6)"),
+    ("preceding_vel", 0.99, 45.0, "ft/s (× 3.28) or km/h (× 3.6)"),
+    ("v_acc", 0.99, 6.0, "ft/s^2 (× 3.28)"),
+    ("preceding_acc", 0.99, 6.0, "ft/s^2 (× 3.28)"),
+    ("preceding_length", 0.5, 9.0, "ft (× 3.28)"),
+)
+
+
+def check_pairs(df: pd.DataFrame, source: str = "pairs") -> pd.DataFrame:
+    """Check a pairs table against :data:`PAIRS_COLUMNS`; return it typed (a copy).
+
+    Refused, with ``source``, the column, what was received and what was expected: a missing
+    column; a non-numeric or non-finite value; speeds whose 99th percentile of ``|v|`` exceeds
+    45 m/s, accelerations whose 99th percentile of ``|a|`` exceeds 6 m/s², leader lengths
+    whose median exceeds 9 m (ft or km/h where m is expected); speeds that disagree with the
+    positions (the median of ``Δlocal_y / (0.1 s · v_vel)``, or of the leader's
+    ``Δpreceding_local_y / (0.1 s · preceding_vel)``, over consecutive frames outside
+    0.8–1.25: positions and speeds in different units).
+
+    Examples
+    --------
+    >>> from birl.domains.ngsim import read_pairs
+    >>> bad = read_pairs().assign(v_vel=lambda d: d["v_vel"] * 3.6)
+    >>> check_pairs(bad, "kmh.parquet")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    ValueError: kmh.parquet: column v_vel looks like ft/s (× 3.28) or km/h (× 3.6): ...
+    """
+    missing = [c for c in PAIRS_COLUMNS if c not in df.columns]
+    if missing:
+        raise ValueError(
+            f"{source}: missing columns {missing}; a car-following pairs file needs "
+            f"{list(PAIRS_COLUMNS)} (units {PAIRS_COLUMNS})"
+        )
+    if len(df) == 0:
+        raise ValueError(f"{source}: no rows; expected the frames of at least one pair")
+    out = df.copy()
+    out["pair_id"] = out["pair_id"].astype(str)
+    for c in PAIRS_COLUMNS:
+        if c == "pair_id":
+            continue
+        col = out[c].astype(str) if out[c].dtype == "category" else out[c]
+        v = pd.to_numeric(col, errors="coerce").to_numpy(dtype=float)
+        bad = ~np.isfinite(v)
+        if bad.any():
+            r = int(np.argmax(bad))
+            val = df[c].iloc[r]
+            val = val.item() if isinstance(val, np.generic) else val
+            raise ValueError(
+                f"{source}: column {c} row {r} is {val!r}; expected a finite number "
+                f"({PAIRS_COLUMNS[c]})"
+            )
+        out[c] = v
+    if np.any(out["frame_id"] != np.round(out["frame_id"])):
+        raise ValueError(f"{source}: column frame_id holds non-integers; expected frame numbers")
+    out["frame_id"] = out["frame_id"].astype(np.int64)
+    for c, q, limit, unit in _UNIT_CHECKS:
+        got = float(np.quantile(np.abs(out[c]), q))
+        if got > limit:
+            what = f"the {q * 100:.0f}th percentile of |{c}|" if q != 0.5 else f"the median {c}"
+            raise ValueError(
+                f"{source}: column {c} looks like {unit}: {what} is {got:.1f}; expected "
+                f"{PAIRS_COLUMNS[c]}, at most {limit:g}"
+            )
+    o = out.sort_values(["pair_id", "frame_id"], kind="stable")
+    same = (o["pair_id"].to_numpy()[1:] == o["pair_id"].to_numpy()[:-1]) & (
+        np.diff(o["frame_id"].to_numpy()) == 1
+    )
+    for y, v in (("local_y", "v_vel"), ("preceding_local_y", "preceding_vel")):
+        speed = o[v].to_numpy()[:-1]
+        keep = same & (speed > 1.0)
+        if keep.sum() < 10:
+            continue
+        ratio = float(np.median(np.diff(o[y].to_numpy())[keep] / (0.1 * speed[keep])))
+        if not 0.8 <= ratio <= 1.25:
+            hints = {1 / 3.6: f"{v} looks like km/h (× 3.6)", 0.3048: f"{v} looks like ft/s",
+                     1 / 0.3048: f"{y} looks like ft"}  # fmt: skip
+            near = min(hints, key=lambda r: abs(np.log(ratio / r)))
+            hint = f": {hints[near]}" if abs(np.log(ratio / near)) < 0.1 else ""
+            raise ValueError(
+                f"{source}: columns {v} and {y} disagree: the median of Δ{y} / (0.1 s · {v}) "
+                f"is {ratio:.3f}; expected 1 (positions in m, speeds in m/s, frames of 0.1 s)"
+                f"{hint}"
+            )
+    return out
+
+
+def read_pairs_file(path=None) -> pd.DataFrame:
+    """A pairs file (``.parquet`` or ``.csv``) checked by :func:`check_pairs`; ``None`` or
+    ``"shipped"``: the shipped real I-80 pairs (:func:`birl.domains.ngsim.read_pairs`)."""
+    if path is None or str(path) == "shipped":
+        from birl.domains.ngsim import read_pairs
+
+        return check_pairs(read_pairs(units="m"), "the shipped pairs")
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"no such pairs file: {p}")
+    if p.suffix.lower() == ".csv" or p.name.lower().endswith(".csv.gz"):
+        df = pd.read_csv(p)
+    elif p.suffix.lower() in (".parquet", ".pq"):
+        df = pd.read_parquet(p)
+    else:
+        raise ValueError(f"{p}: unknown format {p.suffix!r}; expected .parquet or .csv")
+    return check_pairs(df, str(p))
+
+
+def _equal_count_edges(x, bins: int) -> tuple[float, ...]:
+    e = np.unique(np.round(np.quantile(np.asarray(x, float), np.arange(1, bins) / bins), 3))
+    return tuple(float(v) for v in e)
+
+
+def fit_binning(segments: pd.DataFrame, *, sizes=(6, 5, 4)) -> Binning:
+    """Equal-count bins of (gap, Δv, v) over the frames of ``segments`` (training only).
+
+    The edges of a variable cut into ``n`` bins are its ``1/n, …, (n−1)/n`` quantiles (rounded
+    to 1 mm or 1 mm/s; repeated edges merged); the outer limits extend the observed range by
+    half a unit. ``sizes`` default (6, 5, 4): as many states as :data:`CF_BINNING` (120).
+    """
+    cols = ("gap", "dv", "v_vel")
+    if len(segments) < max(sizes):
+        raise ValueError(f"fit_binning needs at least {max(sizes)} frames; got {len(segments)}")
+    edges, limits = [], []
+    for c, n in zip(cols, sizes):
+        x = segments[c].to_numpy(float)
+        e = _equal_count_edges(x, int(n))
+        edges.append(e)
+        limits.append((float(min(x.min(), e[0]) - 0.5), float(max(x.max(), e[-1]) + 0.5)))
+    return Binning(names=("gap", "dv", "v"), edges=tuple(edges), limits=tuple(limits))
 
 
 def split_pairs(pair_ids, *, train_fraction: float, seed: int) -> tuple[list, list]:
@@ -494,149 +477,3 @@ def build_carfollowing_model(segments: pd.DataFrame, *, config: CarFollowingConf
     tm.add(space.grid(config.num_candidates))
     info = dict(domain="carfollowing", decision_s=config.decision_s, units="m, m/s, m/s^2")
     return tm.problem(config.gamma, features=b.features(), info=info), sim
-
-
-# ----------------------------------------------------------------------------- evaluation
-
-
-def _policy_controller(action, binning: Binning, st: Mapping[str, np.ndarray]):
-    def control(k, y, v):
-        gap = st["y_lead"][:, k] - st["len_lead"][:, k] - y
-        vals = np.stack([gap, v - st["v_lead"][:, k], v], axis=-1)
-        return action[binning.index(np.nan_to_num(vals))]
-
-    return control
-
-
-@dataclass(frozen=True, eq=False)
-class CarFollowingResult:
-    """What :func:`run_carfollowing` learned and measured."""
-
-    train_ids: list
-    """Training pair ids."""
-    test_ids: list
-    """Test pair ids."""
-    problem: Problem
-    """The lifted MDP built on the training frames (S = 120)."""
-    fit: BIRLFit
-    demos: Demonstrations
-    """The training demonstrations (M,)."""
-    idm: IDMFit
-    """IDM calibrated on the training segments."""
-    bc: BehaviourCloning
-    metrics: pd.DataFrame
-    """Per test segment and method (:func:`evaluate_followers`)."""
-    summary: pd.DataFrame
-    """Per method: mean and median RMSE over the test segments, number of collisions."""
-    figures: list = field(default_factory=list)
-    """Paths of the PNG figures."""
-    tables: list = field(default_factory=list)
-    """``[summary, metrics]``."""
-    timings: dict = field(default_factory=dict)
-    """Wall times (s): ``model_s``, ``birl_s``, ``idm_s``, ``evaluate_s``, ``total_s``."""
-    notes: str = ""
-    """What was split, dropped and used."""
-
-
-def run_carfollowing(out_dir, *, seed: int = 0, train_fraction: float = 0.7,
-                     config: CarFollowingConfig | None = None, birl: BIRLConfig | None = None,
-                     pairs: pd.DataFrame | None = None,
-                     figure_pairs: int = 4) -> CarFollowingResult:  # fmt: skip
-    """Learn the follower's reward on training pairs, drive the test followers, compare.
-
-    Parameters
-    ----------
-    out_dir : path
-        Figures and CSV tables are written here.
-    seed : int
-        Seeds the train/test split, the transition estimate and the chain
-        (``jax.random.key(seed)``).
-    train_fraction : float
-        Fraction of the pairs used for training.
-    config, birl
-        Problem and PolicyWalk settings (default ``CarFollowingConfig()`` and
-        ``BIRLConfig(num_warmup=500, num_samples=3000)``).
-    pairs : DataFrame, optional
-        Pairs in metres (default the shipped 100 real pairs).
-    figure_pairs : int
-        Test segments shown in the spacing figure.
-
-    Returns
-    -------
-    CarFollowingResult
-        Methods: the learned policy driven by its Boltzmann mean and by its optimal candidate
-        (:data:`BIRL_METHODS`), IDM calibrated on the training segments, constant speed,
-        behaviour cloning. ``figures``: ``carfollowing_spacing.png`` (real against simulated
-        spacing and speed for ``figure_pairs`` test segments), ``carfollowing_reward.png``;
-        ``tables``: the summary and the per-segment metrics (also written as CSV).
-    """
-    import jax
-
-    from birl.reports import highway_figures as hf
-
-    config = CarFollowingConfig() if config is None else config
-    birl = BIRLConfig(num_warmup=500, num_samples=3000) if birl is None else birl
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    t = {"start": time.perf_counter()}
-    seg = load_segments(pairs, min_segment_s=config.min_segment_s)
-    train_ids, test_ids = split_pairs(seg["pair_id"], train_fraction=train_fraction, seed=seed)
-    train = seg.loc[seg["pair_id"].isin(train_ids)]
-    test = seg.loc[seg["pair_id"].isin(test_ids)]
-    problem, _ = build_carfollowing_model(train, config=config, rng=np.random.default_rng(seed))
-    demos = segment_demonstrations(train, config)
-    t["model"] = time.perf_counter()
-    fit = fit_birl(problem, demos, jax.random.key(seed), config=birl)
-    t["birl"] = time.perf_counter()
-    idm = calibrate_idm(segment_episodes(train), units="m")
-    t["idm"] = time.perf_counter()
-    s, a = demos.pairs()
-    bc = BehaviourCloning.fit(s, a, num_states=config.binning.num_states)
-    b = config.binning
-    controllers = {
-        name: partial(_policy_controller, fit.actions(kind), b)
-        for kind, name in BIRL_METHODS.items()
-    } | {
-        "IDM (calibrated on train)": lambda st: idm_controller(
-            idm.params, st["y_lead"], st["v_lead"], st["len_lead"]
-        ),  # fmt: skip
-        "constant speed": lambda st: constant_speed_controller(),
-        "behaviour cloning": lambda st: _policy_controller(bc.means, b, st),
-    }
-    holds = {k: (1 if k.startswith("IDM") else config.hold) for k in controllers}
-    episodes = segment_episodes(test)
-    metrics, sims = evaluate_followers(episodes, controllers, hold=holds)
-    t["evaluate"] = time.perf_counter()
-    g = metrics.groupby("method", sort=False)
-    summary = g[["rmse_gap_m", "rmse_speed_mps"]].mean().add_prefix("mean_")
-    summary = summary.join(g[["rmse_gap_m", "rmse_speed_mps"]].median().add_prefix("median_"))
-    summary["collisions"] = g["collision"].sum()
-    summary = summary.reset_index()
-    metrics.to_csv(out / "carfollowing_rmse.csv", index=False)
-    summary.to_csv(out / "carfollowing_summary.csv", index=False)
-    panels = []
-    for i, ep in enumerate(episodes[: int(figure_pairs)]):
-        m = slice(0, len(ep))
-        panels.append(dict(id=ep.id, t=ep.t, gap_real=ep.gap, v_real=ep.v,
-                           gaps={k: gv[0][i, m] for k, gv in sims.items()},
-                           speeds={k: gv[1][i, m] for k, gv in sims.items()}))  # fmt: skip
-    figures = [out / "carfollowing_spacing.png", out / "carfollowing_reward.png"]
-    hf.spacing_figure(
-        panels, units="m", title="Real vs simulated car following (test pairs)", path=figures[0]
-    )
-    hf.reward_grid_figure(fit.reward_mean, shape=(b.sizes[0], b.sizes[1] * b.sizes[2]),
-                          std=fit.reward_std, row_label="bin(gap)", col_label="4·bin(Δv) + bin(v)",
-                          marked_states=s, block=(None, b.sizes[2]), path=figures[1],
-                          title="Car following: learned reward")  # fmt: skip
-    t["end"] = time.perf_counter()
-    timings = dict(model_s=t["model"] - t["start"], birl_s=fit.wall_s, idm_s=t["idm"] - t["birl"],
-                   evaluate_s=t["evaluate"] - t["idm"], total_s=t["end"] - t["start"])  # fmt: skip
-    notes = (
-        f"{seg['pair_id'].nunique()} pairs in {seg['segment_id'].nunique()} segments (split at "
-        f"frame holes: {seg.attrs['split_pairs']}; dropped < {config.min_segment_s} s: "
-        f"{seg.attrs['dropped']}); {len(train_ids)} training pairs ({demos.num_pairs} "
-        f"demonstrations), {len(test_ids)} test pairs; seed {seed}."
-    )
-    return CarFollowingResult(train_ids, test_ids, problem, fit, demos, idm, bc, metrics, summary,
-                              figures=figures, tables=[summary, metrics], timings=timings,
-                              notes=notes)  # fmt: skip

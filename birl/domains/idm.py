@@ -44,6 +44,7 @@ __all__ = [
     "IDMFit",
     "IDMParams",
     "calibrate_idm",
+    "idm_starts",
     "constant_speed_controller",
     "evaluate_followers",
     "idm_acceleration",
@@ -142,6 +143,19 @@ class IDMParams:
         f = _unit_factor(units)
         lo = np.array([1.0 * f, 0.1, 0.0, 0.1 * f, 0.1 * f])
         hi = np.array([70.0 * f, 5.0, 10.0 * f, 5.0 * f, 8.0 * f])
+        return lo, hi
+
+    @staticmethod
+    def physical_bounds(units: str = "m") -> tuple[np.ndarray, np.ndarray]:
+        """A narrower box of physically plausible drivers for ``(v0, T, s0, a, b)``: v0 5–45
+        m/s, T 0.3–3 s, s0 0.5–6 m, a 0.3–4 m/s², b 0.5–5 m/s² (converted for ``units="ft"``).
+
+        Least squares on spacing alone can trade a zero jam distance against a small
+        comfortable deceleration (both lengthen the simulated gap); this box keeps the
+        calibrated driver one that could exist (Treiber & Kesting 2013, Table 11.2)."""
+        f = _unit_factor(units)
+        lo = np.array([5.0 * f, 0.3, 0.5 * f, 0.3 * f, 0.5 * f])
+        hi = np.array([45.0 * f, 3.0, 6.0 * f, 4.0 * f, 5.0 * f])
         return lo, hi
 
     def as_array(self) -> np.ndarray:
@@ -353,16 +367,21 @@ class IDMFit:
     """Result of :func:`calibrate_idm`."""
 
     params: IDMParams
-    """Calibrated parameters."""
+    """Calibrated parameters (the best start's)."""
     rmse_gap: float
     """RMS gap (spacing) error of the calibrated model on the calibration episodes."""
     rmse_speed: float
     """RMS speed error on the calibration episodes."""
     cost: float
-    """Final least-squares cost ``½ Σ r²``."""
+    """Final least-squares cost ``½ Σ r²`` of the best start."""
     num_evaluations: int
+    """Residual evaluations over all starts (finite-difference Jacobians not counted)."""
     success: bool
     message: str
+    starts: tuple = ()
+    """``(start (5,), end (5,), cost)`` of every start, in order (the best is ``params``)."""
+    bounds: tuple | None = None
+    """The box ``(lo (5,), hi (5,))`` the parameters were bounded to."""
 
 
 def _simulate_idm(x, stacked, dt, hold, a_bounds, delta):
@@ -380,6 +399,23 @@ def _simulate_idm(x, stacked, dt, hold, a_bounds, delta):
     return y, v
 
 
+def idm_starts(x0, lo, hi, num_starts: int, seed: int = 0) -> np.ndarray:
+    """``num_starts`` starting points (num_starts, 5) in the box ``[lo, hi]``: ``x0`` first,
+    then a seeded Latin hypercube (one draw per stratum of each coordinate)."""
+    n = int(num_starts)
+    if n < 1:
+        raise ValueError(f"num_starts must be >= 1; got {num_starts}")
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    inner = lambda x: np.clip(x, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))  # noqa: E731
+    out = [inner(np.asarray(x0, float))]
+    if n > 1:
+        rng = np.random.default_rng(seed)
+        u = (rng.permuted(np.tile(np.arange(n - 1), (len(lo), 1)), axis=1).T
+             + rng.random((n - 1, len(lo)))) / (n - 1)  # fmt: skip
+        out += list(inner(lo + u * (hi - lo)))
+    return np.stack(out)
+
+
 def calibrate_idm(
     episodes: Sequence[FollowEpisode],
     *,
@@ -389,6 +425,9 @@ def calibrate_idm(
     dt: float = 0.1,
     a_bounds: tuple[float, float] | None = None,
     max_nfev: int = 60,
+    bounds: tuple | None = None,
+    num_starts: int = 1,
+    seed: int = 0,
 ) -> IDMFit:
     """Calibrate the IDM on real follower trajectories by bounded least squares.
 
@@ -396,8 +435,11 @@ def calibrate_idm(
     its replayed leader (IDM evaluated every frame, clipped to ``a_bounds``); the residuals
     over all valid frames are ``[y_sim − y_real, w·(v_sim − v_real)]`` (the spacing error
     equals the position error, the leader being the real one), ``w = speed_weight`` in s.
-    ``scipy.optimize.least_squares`` (trust-region reflective, box :meth:`IDMParams.bounds`,
-    2-point finite differences) minimises ``½ Σ r²`` over ``(v0, T, s0, a, b)``; δ = 4.
+    ``scipy.optimize.least_squares`` (trust-region reflective, box ``bounds``, 2-point
+    finite differences) minimises ``½ Σ r²`` over ``(v0, T, s0, a, b)``; δ = 4. With
+    ``num_starts > 1`` it runs from ``x0`` and from ``num_starts − 1`` Latin-hypercube points
+    of the box (:func:`idm_starts`) and keeps the lowest cost: the spacing cost has several
+    local optima (a zero jam distance traded against a small deceleration, for one).
 
     Parameters
     ----------
@@ -405,11 +447,18 @@ def calibrate_idm(
     units : {"m", "ft"}
         Units of the data (sets the default start and the box).
     x0 : IDMParams, optional
-        Start (default :meth:`IDMParams.default`), clipped into the box.
+        First start (default :meth:`IDMParams.default`), clipped into the box.
     a_bounds : (low, high), optional
         Acceleration clip; default ±11.2 ft/s² in the given units.
     max_nfev : int
-        Budget of residual evaluations (each one simulates every episode once).
+        Budget of residual evaluations per start (each one simulates every episode once).
+    bounds : (lo (5,), hi (5,)), optional
+        The box of ``(v0, T, s0, a, b)``; default :meth:`IDMParams.bounds` (wide);
+        :meth:`IDMParams.physical_bounds` is the box of plausible drivers.
+    num_starts : int
+        Starts of the optimiser (the best is kept).
+    seed : int
+        Seeds the Latin-hypercube starts.
 
     Returns
     -------
@@ -418,9 +467,10 @@ def calibrate_idm(
     from scipy.optimize import least_squares
 
     stacked = stack_episodes(episodes)
-    lo, hi = IDMParams.bounds(units)
+    lo, hi = IDMParams.bounds(units) if bounds is None else (np.asarray(b, float) for b in bounds)
+    if lo.shape != (5,) or hi.shape != (5,) or np.any(lo >= hi):
+        raise ValueError(f"bounds must be two arrays (5,) with lo < hi; got {lo}, {hi}")
     x0 = IDMParams.default(units) if x0 is None else x0
-    start = np.clip(x0.as_array(), lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
     amax = A_MAX_M if units == "m" else A_MAX_FT
     a_bounds = (-amax, amax) if a_bounds is None else a_bounds
     mask = stacked["mask"]
@@ -430,18 +480,25 @@ def calibrate_idm(
         r = np.concatenate([(y - stacked["y"])[mask], speed_weight * (v - stacked["v"])[mask]])
         return np.nan_to_num(r, nan=1e6)
 
-    res = least_squares(
-        residuals, start, bounds=(lo, hi), x_scale=hi - lo, max_nfev=max_nfev, diff_step=1e-3
-    )
-    y, v = _simulate_idm(res.x, stacked, dt, 1, a_bounds, x0.delta)
+    runs, nfev = [], 0
+    for start in idm_starts(x0.as_array(), lo, hi, num_starts, seed):
+        res = least_squares(
+            residuals, start, bounds=(lo, hi), x_scale=hi - lo, max_nfev=max_nfev, diff_step=1e-3
+        )
+        runs.append((start, res))
+        nfev += int(res.nfev)
+    best = min(runs, key=lambda r: r[1].cost)[1]
+    y, v = _simulate_idm(best.x, stacked, dt, 1, a_bounds, x0.delta)
     return IDMFit(
-        params=IDMParams.from_array(res.x, delta=x0.delta),
+        params=IDMParams.from_array(best.x, delta=x0.delta),
         rmse_gap=float(np.sqrt(np.mean((y - stacked["y"])[mask] ** 2))),
         rmse_speed=float(np.sqrt(np.mean((v - stacked["v"])[mask] ** 2))),
-        cost=float(res.cost),
-        num_evaluations=int(res.nfev),
-        success=bool(res.success),
-        message=str(res.message),
+        cost=float(best.cost),
+        num_evaluations=nfev,
+        success=bool(best.success),
+        message=str(best.message),
+        starts=tuple((s, r.x, float(r.cost)) for s, r in runs),
+        bounds=(lo, hi),
     )
 
 

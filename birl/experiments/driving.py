@@ -1,0 +1,303 @@
+"""BIRL fitted to a driving problem: the chains and the policy they imply (DESIGN §6.3, §6.4).
+
+Shared by the car-following (:mod:`birl.experiments.carfollowing`) and merge
+(:mod:`birl.experiments.highway`) drivers: :func:`fit_birl` runs PolicyWalk with the exact
+solver through :func:`birl.experiments.run_until_converged` (≥ 4 chains from over-dispersed
+starts, extended until every state's rank-normalised R-hat ≤ ``rhat_max`` and bulk ESS ≥
+``ess_min`` or a cap), then solves the MDP for the posterior-mean reward ``R̄`` and for each of
+a thinned set of posterior draws, giving three action maps (:data:`BIRL_METHODS`):
+
+* ``"boltzmann"``: ``Σ_k softmax_k(αQ*(s, ·; R̄)) μ_k``, the mean of the learned policy's
+  candidate distribution at the posterior mean;
+* ``"optimal"``: ``μ_{π(s)}``, ``π(s) = argmax_k Q*(s, k; R̄)``;
+* ``"predictive"``: the posterior predictive mean action
+  ``E_{R | D}[Σ_k softmax_k(αQ*(s, ·; R)) μ_k]``, averaged over the thinned draws.
+
+The domains (:mod:`birl.domains`) hold the problems and simulators; this room runs chains and
+may import :mod:`birl.inference` and :mod:`birl.experiments`, never :mod:`birl.reports` at
+module level.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from birl.domains.carfollowing import optimal_q_numpy
+from birl.models import Demonstrations, Problem
+
+__all__ = [
+    "BIRL_METHODS",
+    "BIRLFit",
+    "DrivingBIRLConfig",
+    "fit_birl",
+    "policy_actions",
+    "thinning_for",
+]
+
+BIRL_METHODS = {
+    "boltzmann": "BIRL (Boltzmann mean)",
+    "optimal": "BIRL (optimal candidate)",
+    "predictive": "BIRL (posterior predictive)",
+}
+"""Names of the ways a learned policy drives (:meth:`BIRLFit.actions`)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class DrivingBIRLConfig:
+    """PolicyWalk settings of a driving fit (ExactSolver; uniform prior on ``[−r_max, r_max]^S``).
+
+    The sweep's learner has its own :class:`birl.experiments.methods.BIRLConfig`; this one
+    adds the convergence protocol's round sizes and the number of draws the posterior
+    predictive policy averages over.
+    """
+
+    num_warmup: int = 1000
+    """Warm-up iterations per chain (the lattice step adapts, then is frozen)."""
+    num_samples: int = 4000
+    """Iterations per chain of the first round (a multiple of ``thinning``, ≥ 4 draws)."""
+    max_samples: int = 16000
+    """Cap on the iterations per chain after warm-up (rounds double until it)."""
+    num_chains: int = 4
+    thinning: int = 10
+    rhat_max: float = 1.05
+    ess_min: float = 400.0
+    alpha: float = 10.0
+    """The expert's rationality α."""
+    step_size: float = 0.05
+    """Initial lattice step δ."""
+    r_max: float = 1.0
+    max_switches: int = 128
+    """:class:`~birl.inference.ExactSolver`'s greedy switches per re-solve before it falls back
+    to policy iteration."""
+    predictive_draws: int = 100
+    """Posterior draws (evenly spaced over all chains) the predictive policy averages; 0: none."""
+    progress: bool = True
+    """A progress bar on stderr while the chains run."""
+
+    def __post_init__(self):
+        for name in ("num_samples", "max_samples", "thinning"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
+        if int(self.num_chains) < 2:
+            raise ValueError(f"num_chains must be >= 2 for R-hat; got {self.num_chains}")
+        if self.num_samples % self.thinning or self.num_samples // self.thinning < 4:
+            raise ValueError(
+                f"num_samples ({self.num_samples}) must be a multiple of thinning "
+                f"({self.thinning}) giving >= 4 draws per chain"
+            )
+        if self.max_samples < self.num_samples:
+            raise ValueError(
+                f"max_samples ({self.max_samples}) must be >= num_samples ({self.num_samples})"
+            )
+        if int(self.predictive_draws) < 0:
+            raise ValueError(f"predictive_draws must be >= 0; got {self.predictive_draws}")
+
+
+def thinning_for(num_samples: int, most: int = 10) -> int:
+    """The largest thinning ``≤ most`` that divides ``num_samples`` and keeps ≥ 4 draws.
+
+    >>> thinning_for(1000), thinning_for(30), thinning_for(10)
+    (10, 6, 2)
+    """
+    n = int(num_samples)
+    if n < 4:
+        raise ValueError(f"num_samples must be >= 4 (4 draws per chain); got {num_samples}")
+    return max(t for t in range(1, int(most) + 1) if n % t == 0 and n // t >= 4)
+
+
+def policy_actions(transition, gamma: float, reward, means, alpha: float):
+    """``(Q* (S, K), optimal candidate (S,), Boltzmann mean action (S,))`` of one reward."""
+    q = optimal_q_numpy(transition, gamma, reward)
+    z = alpha * (q - q.max(1, keepdims=True))
+    p = np.exp(z) / np.exp(z).sum(1, keepdims=True)
+    return q, q.argmax(1), p @ np.asarray(means, dtype=float)
+
+
+@dataclass(frozen=True, eq=False)
+class BIRLFit:
+    """A PolicyWalk posterior, its convergence and the policies it implies."""
+
+    draws: np.ndarray
+    """(chain, draw, S) recorded reward draws."""
+    reward_mean: np.ndarray
+    """(S,) posterior mean."""
+    reward_std: np.ndarray
+    """(S,) posterior standard deviation."""
+    q: np.ndarray
+    """(S, K) ``Q*`` for the posterior-mean reward."""
+    policy: np.ndarray
+    """(S,) optimal candidate for the posterior-mean reward."""
+    action: np.ndarray
+    """(S,) ``μ_{π(s)}``: the mean of that candidate."""
+    boltzmann_action: np.ndarray
+    """(S,) ``Σ_k softmax_k(α Q*(s, ·)) μ_k``."""
+    sample_stats: dict
+    """Recorded kernel fields, arrays (chain, draw)."""
+    wall_s: float
+    """Sampling wall time, compile included (s)."""
+    alpha: float
+    predictive_action: np.ndarray | None = None
+    """(S,) posterior predictive mean action (``None``: not computed)."""
+    convergence: dict | None = None
+    """``converged``, ``rhat_max``, ``ess_bulk_min``, ``rhat_threshold``, ``ess_threshold``,
+    ``num_samples`` (iterations per chain), ``num_chains``, ``detail`` (a sentence)."""
+    acceptance_rate: float = float("nan")
+    """Mean MH acceptance probability over all iterations and chains."""
+    solver_calls: int = 0
+    """Re-solves over all chains."""
+
+    def actions(self, kind: str = "boltzmann") -> np.ndarray:
+        """Action per state (S,) of one of :data:`BIRL_METHODS`."""
+        if kind not in BIRL_METHODS:
+            raise ValueError(f"kind must be one of {tuple(BIRL_METHODS)}; got {kind!r}")
+        if kind == "predictive":
+            if self.predictive_action is None:
+                raise ValueError("this fit has no posterior predictive policy (predictive_draws=0)")
+            return self.predictive_action
+        return self.boltzmann_action if kind == "boltzmann" else self.action
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        """The action maps this fit has."""
+        return tuple(
+            k for k in BIRL_METHODS if k != "predictive" or self.predictive_action is not None
+        )
+
+    def inference_data(self, demos: Demonstrations | None = None):
+        """ArviZ object of the run (:func:`birl.reports.to_inference_data`)."""
+        from birl.reports import to_inference_data
+
+        return to_inference_data({"reward": self.draws}, sample_stats=self.sample_stats,
+                                 demos=demos)  # fmt: skip
+
+
+class _Progress:
+    """A tqdm bar on stderr over the iterations per chain, advanced at every check."""
+
+    def __init__(self, config: DrivingBIRLConfig, label: str):
+        self.bar = None
+        if config.progress:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=config.max_samples, desc=f"{label} (iterations per chain)",
+                            unit="it", file=sys.stderr, leave=False,
+                            dynamic_ncols=True)  # fmt: skip
+
+    def __call__(self, done: int, summary) -> None:
+        if self.bar is not None:
+            self.bar.update(done - self.bar.n)
+            self.bar.set_postfix_str(
+                f"R-hat {summary.rhat_max:.3g}, ESS {summary.ess_bulk_min:.0f}", refresh=True
+            )
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def fit_birl(
+    problem: Problem,
+    demos: Demonstrations,
+    rng_key,
+    *,
+    config: DrivingBIRLConfig | None = None,
+    label: str = "BIRL chains",
+) -> BIRLFit:
+    """BIRL by PolicyWalk with the exact solver, run until converged; deterministic per key.
+
+    Parameters
+    ----------
+    problem : Problem
+        A continuous-action lifted MDP (S states, K candidates).
+    demos : Demonstrations
+    rng_key : jax PRNG key
+        Chain ``c`` starts from ``jax.random.split(rng_key, num_chains)[c]``.
+    config : DrivingBIRLConfig, optional
+    label : str
+        The progress bar's label.
+
+    Returns
+    -------
+    BIRLFit
+        Draws (chain, draw, S), ``R̄`` and its std, ``Q*(·, ·; R̄)`` (S, K), the optimal
+        candidates, the action maps (:meth:`BIRLFit.actions`), the convergence verdict. A
+        :class:`~birl.experiments.NotConvergedWarning` names the worst R-hat and ESS when the
+        cap stopped the chains.
+    """
+    import jax
+
+    from birl.experiments.converge import NotConvergedWarning, run_until_converged
+    from birl.inference import ExactSolver
+    from birl.models import birl_model
+
+    config = DrivingBIRLConfig() if config is None else config
+    if not problem.is_continuous:
+        raise ValueError("fit_birl needs a continuous-action problem (candidate means)")
+    bar = _Progress(config, label)
+    t0 = time.perf_counter()
+    try:
+        out = run_until_converged(
+            birl_model,
+            problem.replace(features=None, info={}),
+            demos,
+            rng_key=rng_key,
+            num_warmup=config.num_warmup,
+            num_samples=config.num_samples,
+            max_samples=config.max_samples,
+            num_chains=config.num_chains,
+            thinning=config.thinning,
+            rhat_max=config.rhat_max,
+            ess_min=config.ess_min,
+            step_size=config.step_size,
+            solver=ExactSolver(max_switches=config.max_switches),
+            warn=False,
+            callback=bar,
+            prior="uniform",
+            r_max=config.r_max,
+            alpha=config.alpha,
+        )
+    finally:
+        bar.close()
+    draws = np.asarray(jax.block_until_ready(out.run.reward))
+    wall = time.perf_counter() - t0
+    s = out.summary
+    detail = (
+        f"{config.num_chains} chains × {out.num_samples} iterations after {config.num_warmup} "
+        f"warm-up (every {config.thinning}th kept); stopped by "
+        f"{'convergence' if out.converged else 'the cap max_samples=' + str(config.max_samples)}"
+    )
+    convergence = dict(converged=bool(out.converged), rhat_max=float(s.rhat_max),
+                       ess_bulk_min=float(s.ess_bulk_min), rhat_threshold=float(s.rhat_threshold),
+                       ess_threshold=float(s.ess_threshold), num_samples=int(out.num_samples),
+                       num_chains=int(config.num_chains), detail=detail)  # fmt: skip
+    if not out.converged:
+        warnings.warn(
+            f"{label}: PolicyWalk posterior {s.message()} after {out.num_samples} iterations per "
+            f"chain (max_samples={config.max_samples}); the BIRL figures are not a converged "
+            "posterior",
+            NotConvergedWarning,
+            stacklevel=2,
+        )
+    t = np.asarray(problem.transition, float)
+    means = np.asarray(problem.means, dtype=float)
+    flat = draws.reshape(-1, draws.shape[-1])
+    mean = flat.mean(0)
+    q, policy, boltzmann = policy_actions(t, problem.gamma, mean, means, config.alpha)
+    predictive = None
+    if config.predictive_draws:
+        pick = np.unique(np.linspace(0, len(flat) - 1, int(config.predictive_draws)).astype(int))
+        predictive = np.mean(
+            [policy_actions(t, problem.gamma, flat[i], means, config.alpha)[2] for i in pick], 0
+        )
+    return BIRLFit(draws=draws, reward_mean=mean, reward_std=flat.std(0), q=q, policy=policy,
+                   action=means[policy], boltzmann_action=boltzmann,
+                   sample_stats={k: np.asarray(v) for k, v in out.run.sample_stats.items()},
+                   wall_s=wall, alpha=config.alpha, predictive_action=predictive,
+                   convergence=convergence,
+                   acceptance_rate=float(np.mean(out.run.acceptance_rate)),
+                   solver_calls=int(np.sum(out.run.num_solver_calls)))  # fmt: skip

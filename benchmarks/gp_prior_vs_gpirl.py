@@ -18,7 +18,7 @@ Learners (one row each):
 * ``BIRL GP (EB)`` (``--eb``) — two-stage empirical Bayes: the GP's hyperparameters by
   type-II maximum likelihood on the ``BIRL GP`` chain's posterior mean at the demonstrated
   states (nugget ≥ step²), then a second chain (its time includes the first).
-* ``GPIRL`` — :func:`birl.inference.lbfgs.fit_gpirl` on the discrete features (the paper's
+* ``GPIRL`` — :func:`birl.inference.gpirl_fit.fit_gpirl` on the discrete features (the paper's
   setting), ``MaxEnt`` — :func:`birl.inference.lbfgs.fit_maxent` on the same features.
 
 BIRL's reward is the posterior mean of one chain started at ``R = 0`` (``--warmup`` +
@@ -45,7 +45,8 @@ from numpyro.infer import MCMC  # noqa: E402
 
 from birl.domains import objectworld  # noqa: E402
 from birl.inference import ExactSolver, PolicyWalk  # noqa: E402
-from birl.inference.lbfgs import fit_gpirl, fit_maxent  # noqa: E402
+from birl.inference.gpirl_fit import fit_gpirl  # noqa: E402
+from birl.inference.lbfgs import fit_maxent  # noqa: E402
 from birl.models import birl_model  # noqa: E402
 from birl.models.gp_prior import GPPrior, fit_gp_hyperparameters  # noqa: E402
 from birl.reports import evd  # noqa: E402

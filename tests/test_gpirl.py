@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from birl.inference.lbfgs import GPIRLConfig, fit_gpirl, fit_maxent
+from birl.inference.gpirl_fit import GPIRLConfig, fit_gpirl
+from birl.inference.lbfgs import fit_maxent
 from birl.models import ActionSpace, Demonstrations, Problem
 from birl.models.gpirl import (
     GPIRLParams,

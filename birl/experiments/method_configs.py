@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from birl.inference.lbfgs import GPIRLConfig
+from birl.inference.gpirl_fit import GPIRLConfig
 
 __all__ = [
     "BIRLConfig",

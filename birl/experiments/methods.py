@@ -24,7 +24,7 @@ a Bayesian method. :data:`METHODS` registers them by name:
 ``birl-nuts``     NUTS (:func:`birl.inference.run_nuts`, the implicit derivative of ``Q*``),
                   uniform prior on ``[-1, 1]^S``, α as ``birl-exact``, 4 chains (see
                   :class:`NUTSConfig`)
-``gpirl``         :func:`birl.inference.lbfgs.fit_gpirl` on the 8-direction discretisation
+``gpirl``         :func:`birl.inference.gpirl_fit.fit_gpirl` on the 8-direction discretisation
                   of the angle (:func:`birl.models.gpirl.discretise_angle_problem`)
 ``maxent``        :func:`birl.inference.lbfgs.fit_maxent`, same discretisation
 ``zero``          reference: the zero reward
@@ -69,7 +69,8 @@ from birl.experiments.method_configs import (
     ReferenceConfig,
     TrialResult,
 )
-from birl.inference.lbfgs import fit_gpirl, fit_maxent
+from birl.inference.gpirl_fit import fit_gpirl
+from birl.inference.lbfgs import fit_maxent
 from birl.models import PRIORS, Demonstrations, birl_model, reward_prior
 from birl.models.gpirl import discretise_angle_problem
 

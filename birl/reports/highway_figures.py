@@ -49,7 +49,7 @@ def _style(name: str) -> dict:
     return {}
 
 
-def _grid_panel(fig, ax, values, title, cmap, block, vmin=None, vmax=None):
+def _grid_panel(fig, ax, values, title, cmap, block, vmin=None, vmax=None, label="reward"):
     rows, cols = values.shape
     im = ax.imshow(values, origin="lower", cmap=cmap, vmin=vmin, vmax=vmax, aspect="auto",
                    interpolation="nearest")  # fmt: skip
@@ -61,7 +61,8 @@ def _grid_panel(fig, ax, values, title, cmap, block, vmin=None, vmax=None):
     for b in range(row_block, rows, row_block) if row_block else ():
         ax.axhline(b - 0.5, color="white", lw=0.8)
     ax.set_title(title, fontsize=10)
-    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    bar.set_label(label)
 
 
 def reward_grid_figure(
@@ -77,7 +78,8 @@ def reward_grid_figure(
     path=None,
 ) -> Figure:
     """A state reward laid out row-major on a ``rows × cols`` grid (state ``s`` at
-    row ``s // cols``, column ``s % cols``), with its posterior std beside it if given.
+    row ``s // cols``, column ``s % cols``), with its posterior std beside it (below it when
+    the two would not fit a page side by side) if given.
 
     Parameters
     ----------
@@ -95,18 +97,21 @@ def reward_grid_figure(
     rows, cols = (int(x) for x in shape)
     if reward.size != rows * cols:
         raise ValueError(f"reward has {reward.size} states; shape {shape} needs {rows * cols}")
-    panels = [(reward, "posterior mean reward", "viridis")]
+    panels = [(reward, "posterior mean reward", "viridis", "reward")]
     if std is not None:
         std = np.asarray(std, dtype=float).reshape(-1)
         if std.shape != reward.shape:
             raise ValueError(f"std must have shape {reward.shape}; got {std.shape}")
-        panels.append((std, "posterior std", "magma"))
+        panels.append((std, "posterior std", "magma", "sd of the reward"))
     width = min(9.0, max(4.0, 0.22 * cols)) + 1.2
     height = min(6.0, max(2.6, 0.22 * rows)) + 1.4
-    fig = Figure(figsize=(width * len(panels), height))
-    axes = fig.subplots(1, len(panels), squeeze=False)[0]
-    for ax, (v, name, cmap) in zip(axes, panels):
-        _grid_panel(fig, ax, v.reshape(rows, cols), name, cmap, block)
+    # Side by side while the figure fits a page (about 12 in); else one panel a row.
+    stacked = width * len(panels) > 12.5
+    nrows, ncols = (len(panels), 1) if stacked else (1, len(panels))
+    fig = Figure(figsize=(width * ncols, height * nrows))
+    axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
+    for ax, (v, name, cmap, label) in zip(axes, panels):
+        _grid_panel(fig, ax, v.reshape(rows, cols), name, cmap, block, label=label)
         ax.set_xlabel(col_label)
         ax.set_ylabel(row_label)
         if marked_states is not None and len(marked_states):

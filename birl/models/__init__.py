@@ -1,4 +1,8 @@
-"""The lifted MDP, demonstrations, priors, the BIRL likelihood and its NumPyro model."""
+"""The lifted MDP, demonstrations, priors, the BIRL likelihood and its NumPyro model.
+
+The mathematics of the package: it imports no other birl package (``tests/test_architecture.py``
+checks it), and neither torch nor dask.
+"""
 
 from birl.models.demonstrations import Demonstrations
 from birl.models.likelihood import PRIORS, birl_model, log_likelihood, reward_prior

@@ -1,0 +1,136 @@
+"""Policy evaluation and policy iteration on the host, in float64 NumPy.
+
+The compiled JAX versions (:mod:`birl.models.mdp`) run inside chains; these run where the
+caller is on the host anyway — the TRPO solver's exact critic, the driving fits, the report
+metrics — and where float64 and no compilation matter more than speed. One implementation
+serves all of them:
+
+* :func:`policy_transition` — ``T_π[s, s'] = T[s, π(s), s']`` for a deterministic policy, or
+  ``Σ_k π(k | s) T[s, k, s']`` for a stochastic one;
+* :func:`policy_values` — ``V^π = (I − γ T_π)⁻¹ R`` by one dense solve;
+* :func:`host_policy_iteration` — Howard's policy iteration from candidate 0, a state
+  switching only when its advantage exceeds ``tol`` (ties keep the current candidate, so it
+  cannot cycle), returning ``Q*``, the policy and ``V*``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = ["HostPolicyIteration", "host_policy_iteration", "policy_transition", "policy_values"]
+
+
+def _transition(transition) -> np.ndarray:
+    t = np.asarray(transition, dtype=np.float64)
+    if t.ndim != 3 or t.shape[0] != t.shape[2]:
+        raise ValueError(f"transition must have shape (S, K, S); got {t.shape}")
+    return t
+
+
+def _reward(reward, num_states: int) -> np.ndarray:
+    r = np.asarray(reward, dtype=np.float64)
+    if r.shape != (num_states,):
+        raise ValueError(f"reward must have shape (S,) = ({num_states},); got {r.shape}")
+    if not np.all(np.isfinite(r)):
+        raise ValueError("reward must be finite; got NaN or infinite entries")
+    return r
+
+
+def _gamma(gamma) -> float:
+    if isinstance(gamma, bool) or not isinstance(gamma, int | float | np.floating | np.integer):
+        raise TypeError(f"gamma must be a number in [0, 1); got {gamma!r}")
+    if not 0.0 <= float(gamma) < 1.0:
+        raise ValueError(f"gamma must lie in [0, 1); got {gamma}")
+    return float(gamma)
+
+
+def policy_transition(transition, policy) -> np.ndarray:
+    """``T_π`` (S, S) of a deterministic policy (S,) int or a stochastic one (S, K).
+
+    Examples
+    --------
+    >>> T = np.zeros((2, 2, 2)); T[:, 0, 0] = 1.0; T[:, 1, 1] = 1.0
+    >>> policy_transition(T, [1, 0]).tolist()
+    [[0.0, 1.0], [1.0, 0.0]]
+    >>> policy_transition(T, [[0.5, 0.5], [1.0, 0.0]]).tolist()
+    [[0.5, 0.5], [1.0, 0.0]]
+    """
+    t = _transition(transition)
+    n, k, _ = t.shape
+    pol = np.asarray(policy)
+    if pol.shape == (n,) and pol.dtype.kind in "iu":
+        if np.any((pol < 0) | (pol >= k)):
+            raise ValueError(f"policy entries must be candidate indices in [0, {k}); got {pol}")
+        return t[np.arange(n), pol]
+    if pol.shape == (n, k) and pol.dtype.kind == "f":
+        if np.any(pol < 0) or not np.allclose(pol.sum(1), 1.0, atol=1e-6):
+            raise ValueError("a stochastic policy's rows must be probabilities summing to 1")
+        return np.einsum("sk,skt->st", pol, t)
+    raise ValueError(
+        f"policy must have shape (S,) = ({n},) of ints (candidate indices) or (S, K) = "
+        f"({n}, {k}) of floats (probabilities); got shape {pol.shape}, dtype {pol.dtype}"
+    )
+
+
+def policy_values(transition, gamma, reward, policy) -> np.ndarray:
+    """``V^π = (I − γ T_π)⁻¹ R`` (S,) in float64.
+
+    Examples
+    --------
+    >>> T = np.zeros((2, 2, 2)); T[:, 0, 0] = 1.0; T[:, 1, 1] = 1.0
+    >>> policy_values(T, 0.5, [0.0, 1.0], [1, 1]).tolist()   # V(1) = 1 / (1 − 0.5)
+    [1.0, 2.0]
+    """
+    t_pi = policy_transition(transition, policy)
+    n = t_pi.shape[0]
+    return np.linalg.solve(np.eye(n) - _gamma(gamma) * t_pi, _reward(reward, n))
+
+
+class HostPolicyIteration(NamedTuple):
+    """``Q*`` (S, K), an optimal policy (S,) int64, ``V*`` (S,) and the iterations taken."""
+
+    q: np.ndarray
+    policy: np.ndarray
+    value: np.ndarray
+    iterations: int
+
+
+def host_policy_iteration(
+    transition, gamma, reward, *, tol: float = 1e-10, max_iter: int = 1000, policy=None
+) -> HostPolicyIteration:
+    """Howard's policy iteration in float64 from ``policy`` (default: candidate 0 everywhere).
+
+    A state switches to its greedy candidate only when the advantage exceeds ``tol``; the
+    loop ends when no state does. ``RuntimeError`` after ``max_iter`` iterations.
+
+    Examples
+    --------
+    Two states, two candidates (stay, move); only state 1 pays:
+
+    >>> T = np.zeros((2, 2, 2))
+    >>> T[0, 0, 0] = T[1, 0, 1] = 1.0     # stay
+    >>> T[0, 1, 1] = T[1, 1, 0] = 1.0     # move
+    >>> out = host_policy_iteration(T, 0.5, [0.0, 1.0])
+    >>> out.policy.tolist(), out.value.tolist()
+    ([1, 0], [1.0, 2.0])
+    >>> out.q.tolist()                    # Q(s, k) = R(s) + γ V*(next)
+    [[0.5, 1.0], [2.0, 1.5]]
+    """
+    t = _transition(transition)
+    g = _gamma(gamma)
+    n, k, _ = t.shape
+    r = _reward(reward, n)
+    pol = np.zeros(n, dtype=np.int64) if policy is None else np.asarray(policy, dtype=np.int64)
+    if pol.shape != (n,) or np.any((pol < 0) | (pol >= k)):
+        raise ValueError(f"policy must be (S,) = ({n},) candidate indices in [0, {k})")
+    rows = np.arange(n)
+    for it in range(1, int(max_iter) + 1):
+        v = np.linalg.solve(np.eye(n) - g * t[rows, pol], r)
+        q = r[:, None] + g * (t @ v)
+        switch = q.max(1) - q[rows, pol] > tol
+        if not switch.any():
+            return HostPolicyIteration(q, pol, v, it)
+        pol = np.where(switch, q.argmax(1), pol)
+    raise RuntimeError(f"policy iteration did not converge in {max_iter} iterations")

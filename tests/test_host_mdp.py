@@ -1,0 +1,63 @@
+"""The host (float64 NumPy) policy evaluation and iteration against the JAX ones."""
+
+import jax
+import numpy as np
+import pytest
+
+from birl.models import Problem, optimal_q, policy_evaluation
+from birl.models.host_mdp import host_policy_iteration, policy_transition, policy_values
+
+
+def _random_mdp(rng, n=12, k=4):
+    t = rng.dirichlet(np.full(n, 0.3), size=(n, k))
+    return t, rng.normal(size=n)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_policy_iteration_matches_the_jax_solver_in_float64(seed):
+    rng = np.random.default_rng(seed)
+    t, r = _random_mdp(rng)
+    out = host_policy_iteration(t, 0.9, r)
+    with jax.enable_x64(True):
+        problem = Problem.from_tabular(t, gamma=0.9)
+        q = np.asarray(optimal_q(problem, r))
+        v = np.asarray(policy_evaluation(problem, out.policy, r))
+    np.testing.assert_allclose(out.q, q, atol=1e-9)
+    np.testing.assert_allclose(out.value, v, atol=1e-9)
+    # Bellman optimality: V* = max_k Q*, and the policy is greedy
+    np.testing.assert_allclose(out.value, out.q.max(1), atol=1e-9)
+    assert np.all(out.q[np.arange(12), out.policy] >= out.q.max(1) - 1e-10)
+
+
+def test_a_warm_start_at_the_optimum_stops_after_one_evaluation():
+    rng = np.random.default_rng(4)
+    t, r = _random_mdp(rng)
+    cold = host_policy_iteration(t, 0.9, r)
+    warm = host_policy_iteration(t, 0.9, r, policy=cold.policy)
+    assert warm.iterations == 1
+    np.testing.assert_array_equal(warm.policy, cold.policy)
+
+
+def test_stochastic_policy_value_is_the_mixture_of_rows():
+    rng = np.random.default_rng(5)
+    t, r = _random_mdp(rng, n=5, k=3)
+    probs = rng.dirichlet(np.ones(3), size=5)
+    t_pi = policy_transition(t, probs)
+    np.testing.assert_allclose(t_pi, (probs[:, :, None] * t).sum(1))
+    v = policy_values(t, 0.8, r, probs)
+    np.testing.assert_allclose(v, r + 0.8 * t_pi @ v, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        ((np.ones((2, 2)), 0.9, [0.0, 0.0], [0, 0]), r"shape \(S, K, S\); got \(2, 2\)"),
+        ((np.full((2, 1, 2), 0.5), 1.0, [0.0, 0.0], [0, 0]), r"gamma must lie in \[0, 1\)"),
+        ((np.full((2, 1, 2), 0.5), 0.9, [0.0], [0, 0]), r"reward must have shape \(S,\)"),
+        ((np.full((2, 1, 2), 0.5), 0.9, [0.0, 0.0], [0, 3]), r"candidate indices in \[0, 1\)"),
+        ((np.full((2, 1, 2), 0.5), 0.9, [0.0, 0.0], [0.5, 0.5]), r"got shape \(2,\)"),
+    ],
+)
+def test_bad_input_is_named(args, match):
+    with pytest.raises(ValueError, match=match):
+        policy_values(*args)

@@ -8,6 +8,7 @@
     birl highway fit ...              BIRL on the 625-state merge problem, per scenario
     birl carfollowing fit ...         car following: fit on training pairs, score test pairs
     birl carfollowing evaluate DIR    score a saved car-following fit on any pairs file
+    birl carfollowing crossvalidate   k-fold cross-validation of car following over pairs
 
 **Exit status.**
 
@@ -622,6 +623,38 @@ def carfollowing_evaluate(
     _check_output_folder(out)
     result = evaluate_carfollowing(fit_dir, pairs, out)
     _print_carfollowing(result, out)
+
+
+@cf_app.command("crossvalidate")
+def carfollowing_crossvalidate(
+    pairs: Path = typer.Option(
+        None, metavar="PAIRS", help=f"pairs to cut into folds: {_PAIRS_HELP} (default: shipped)"
+    ),
+    folds: int = typer.Option(5, min=2, metavar="K", help="folds of pairs"),
+    out: Path = typer.Option(
+        Path("runs/carfollowing-cv"), metavar="FOLDER", help="output folder (fold-k/ per fold)"
+    ),
+    seed: int = typer.Option(0, metavar="SEED", help="fold assignment seed (fold k: SEED + k)"),
+    samples: int = typer.Option(4000, min=4, metavar="N", help="first-round iterations per chain"),
+    max_samples: int = typer.Option(16000, min=4, metavar="N", help="cap on iterations per chain"),
+    warmup: int = typer.Option(1000, min=0, metavar="N", help="warm-up iterations per chain"),
+    progress: bool = typer.Option(True, help="show a progress bar while sampling"),
+):
+    """K-fold cross-validation over pairs: each pair scored by a fit that never saw it."""
+    from birl.experiments.carfollowing import crossvalidate_carfollowing
+    from birl.experiments.driving import DrivingBIRLConfig, thinning_for
+
+    _check_pairs_option(pairs, "--pairs")
+    _check_output_folder(out)
+    with _flags(num_samples="--samples", max_samples="--max-samples", num_warmup="--warmup"):
+        birl = DrivingBIRLConfig(num_warmup=warmup, num_samples=samples, max_samples=max_samples,
+                                 thinning=thinning_for(samples), progress=progress)  # fmt: skip
+        result = crossvalidate_carfollowing(out, pairs=pairs, folds=folds, seed=seed, birl=birl)
+    cols = ["method", "mean_rmse_gap_m", "median_rmse_gap_m", "mean_rmse_speed_mps",
+            "collisions", "closer_than_idm", "wilcoxon_p_gap_vs_idm"]  # fmt: skip
+    print(result.summary[cols].to_string(index=False, float_format=lambda x: f"{x:.3g}"))
+    print(result.notes)
+    print(f"metrics.csv, summary.csv and fold-k/ written to {out}")
 
 
 def main(argv=None) -> None:

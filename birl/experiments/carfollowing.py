@@ -62,6 +62,7 @@ __all__ = [
     "IDM_METHOD",
     "CarFollowingFit",
     "CarFollowingResult",
+    "crossvalidate_carfollowing",
     "evaluate_carfollowing",
     "evaluate_fit",
     "fit_carfollowing",
@@ -516,3 +517,46 @@ def evaluate_carfollowing(fit_dir, pairs, out_dir, *, figure_pairs: int = 4) -> 
         timings=dict(total_s=time.perf_counter() - t0),
         notes=notes,
     )
+
+
+def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int = 0,
+                               config: CarFollowingConfig | None = None,
+                               birl: DrivingBIRLConfig | None = None, idm_starts: int = 6,
+                               idm_max_nfev: int = 60) -> CarFollowingResult:  # fmt: skip
+    """K-fold cross-validation over pairs: every pair is scored once, by a fit that never saw it.
+
+    The pair ids are cut into ``folds`` groups by a seeded permutation; fold ``k`` trains on
+    the others (:func:`run_carfollowing` into ``out_dir/fold-k``) and scores group ``k``.
+    ``out_dir/metrics.csv`` pools the folds' test metrics (a ``fold`` column added) and
+    ``out_dir/summary.csv`` summarises them over all pairs (:func:`summarise_metrics`).
+    """
+    df = _pairs(pairs, "pairs")
+    ids = sorted(df["pair_id"].unique().tolist())
+    if not 2 <= int(folds) <= len(ids):
+        raise ValueError(f"folds must be in [2, {len(ids)}] (the pairs); got {folds}")
+    perm = np.random.default_rng(seed).permutation(len(ids))
+    groups = np.array_split(perm, int(folds))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    results, tables = [], []
+    for k, g in enumerate(groups):
+        test_ids = {ids[i] for i in g}
+        res = run_carfollowing(out / f"fold-{k}", train=df.loc[~df["pair_id"].isin(test_ids)],
+                               test=df.loc[df["pair_id"].isin(test_ids)], seed=seed + k,
+                               config=config, birl=birl, idm_starts=idm_starts,
+                               idm_max_nfev=idm_max_nfev)  # fmt: skip
+        results.append(res)
+        tables.append(res.metrics.assign(fold=k))
+    metrics = pd.concat(tables, ignore_index=True)
+    summary = summarise_metrics(metrics)
+    metrics.to_csv(out / "metrics.csv", index=False)
+    summary.to_csv(out / "summary.csv", index=False)
+    conv = [r.fit.birl.convergence or {} for r in results]
+    notes = (
+        f"{folds}-fold cross-validation over {len(ids)} pairs (seed {seed}); BIRL chains "
+        f"converged in {sum(bool(c.get('converged')) for c in conv)} of {folds} folds, worst "
+        f"R-hat {max(c.get('rhat_max', np.nan) for c in conv):.3f}, least bulk ESS "
+        f"{min(c.get('ess_bulk_min', np.nan) for c in conv):.0f}."
+    )
+    (out / "notes.txt").write_text(notes + "\n")
+    return CarFollowingResult(results[-1].fit, metrics, summary, ids, notes=notes)

@@ -37,6 +37,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from birl._validate import check_int
 from birl.domains.objectworld_grid import (
     check_objects,
     clamp_step,
@@ -66,8 +67,7 @@ MOVES = np.array([(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)])
 
 
 def _int_at_least(name: str, value, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
+    check_int(name, value, low)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -37,6 +37,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.special import ndtr
 
+from birl._validate import check_int
 from birl.domains.objectworld_grid import (
     METRICS,
     check_objects,
@@ -98,8 +99,7 @@ SETTINGS: dict[int, ThesisSetting] = {
 
 
 def _int_at_least(name: str, value, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
+    check_int(name, value, low)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -31,6 +31,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
+from birl._validate import check_int
 from birl.domains import objectworld
 from birl.experiments.checkpoint import _problem_fingerprint
 from birl.experiments.methods import TrialResult, get_method
@@ -85,9 +86,7 @@ def _key(seq: np.random.SeedSequence) -> jax.Array:
 
 
 def _check_int(name: str, value, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}; got {value!r}")
-    return int(value)
+    return check_int(name, value, low)
 
 
 def trial_seeds(root_seed: int, setting: int, trial: int, method: str) -> TrialSeeds:

@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import numpyro
 import numpyro.distributions as dist
 from jax.scipy.special import logsumexp
 from numpyro.distributions import constraints
 
+from birl._validate import check_positive
 from birl.models.demonstrations import Demonstrations
 from birl.models.gp_prior import GPPrior
 from birl.models.mdp import optimal_q
@@ -31,13 +31,7 @@ PRIORS = ("uniform", "gaussian", "gp")
 
 
 def _positive(name, value):
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name} must be a positive number; got {value!r}") from None
-    if not (np.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be a positive number; got {value}")
-    return v
+    return check_positive(name, value)
 
 
 def reward_prior(

@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from birl._validate import check_int
 from birl.models.problem import ActionSpace, Problem
 
 __all__ = ["MonteCarloTransitionModel", "Simulator"]
@@ -28,11 +29,7 @@ Simulator = Callable[[np.ndarray, np.ndarray, np.random.Generator], np.ndarray]
 
 
 def _count(name: str, value) -> int:
-    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
-        raise TypeError(f"{name} must be an integer >= 1; got {value!r}")
-    if value < 1:
-        raise ValueError(f"{name} must be an integer >= 1; got {value}")
-    return int(value)
+    return check_int(name, value, 1)
 
 
 class MonteCarloTransitionModel:

@@ -9,12 +9,12 @@
   again with the same arguments, the run continues from the last block: no draw is lost or
   repeated, and the final draws are bitwise those of an uninterrupted run, because every
   iteration is computed by the same compiled step from the same state.
-* **One compilation per setting.** ``numpyro.infer.MCMC`` compiles the chain for every new
-  ``MCMC`` object and closes over the demonstrations, so each trial of a sweep pays a fresh
-  compilation (~5–10 s on this package's 2-core machine, against ~1 s of sampling). Here the
-  compiled ``init`` and sampling programs are cached per (model, solver, step size,
-  problem content, demonstration shapes, model keyword arguments, block size) and the
-  demonstrations enter them as *arguments*: the trials of one setting share one compilation.
+* **One compilation per shape.** ``numpyro.infer.MCMC`` through its own loop compiles the
+  chain for every new ``MCMC`` object, closed over the problem and the demonstrations. Here
+  the chain is the compiled program of :mod:`birl.inference.policywalk_loop`, keyed on the
+  kernel's options, the model and its keyword arguments and the static parts of the
+  problem; the problem's arrays and the demonstrations are its *arguments*, so every trial
+  of a setting (and every run on a problem of the same shapes) shares one compilation.
 
 Chain ``c`` of ``num_chains`` starts from ``jax.random.split(rng_key, num_chains)[c]`` (the key
 itself for one chain), as ``MCMC(..., chain_method="sequential")`` does; it runs ``num_warmup``
@@ -28,7 +28,6 @@ import hashlib
 import json
 import re
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -36,10 +35,10 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 from birl.experiments.storage import atomic_write_npz, read_npz
-from birl.inference import ExactSolver, PolicyWalk
+from birl.inference import ExactSolver, PolicyWalk, policywalk_loop
+from birl.inference.policywalk_loop import ArrayDemonstrations, demo_leaves
 from birl.models import Demonstrations, Problem
 from birl.models.likelihood import _positive
 
@@ -47,9 +46,6 @@ __all__ = ["CHECKPOINT_FORMAT", "PolicyWalkRun", "clear_compiled_cache", "run_po
 
 CHECKPOINT_FORMAT = "birl.policywalk-checkpoint/2"
 """Format tag stored in every checkpoint file."""
-
-_CACHE: OrderedDict = OrderedDict()
-_CACHE_SIZE = 16
 
 
 class PolicyWalkRun(NamedTuple):
@@ -85,38 +81,8 @@ class PolicyWalkRun(NamedTuple):
 
 
 # --------------------------------------------------------------------------- traced data
-@jax.tree_util.register_pytree_node_class
-class _ArrayDemonstrations(Demonstrations):
-    """Demonstrations whose arrays may be JAX tracers, with a precomputed emission.
-
-    :func:`birl.models.log_likelihood` reads ``pairs()`` and ``log_emission(problem)``; this
-    subclass returns its stored ``(N·L, K)`` emission instead of recomputing it in numpy, so
-    the demonstrations can be an argument of a compiled chain.
-    """
-
-    def __init__(self, states, actions, emission):  # noqa: D107 - bypasses numpy validation
-        object.__setattr__(self, "states", states)
-        object.__setattr__(self, "actions", actions)
-        object.__setattr__(self, "emission", emission)
-
-    def log_emission(self, problem):
-        return self.emission
-
-    def tree_flatten(self):
-        return (self.states, self.actions, self.emission), None
-
-    @classmethod
-    def tree_unflatten(cls, aux, children):
-        return cls(*children)
-
-
-def _demo_leaves(problem: Problem, demos: Demonstrations):
-    demos.validate(problem)
-    s, a = demos.pairs()
-    emission = np.asarray(demos.log_emission(problem))
-    dtype = problem.transition.dtype
-    actions = np.asarray(a, dtype=dtype if problem.is_continuous else np.int32)
-    return (np.asarray(s, np.int32), actions, emission.astype(dtype))
+_ArrayDemonstrations = ArrayDemonstrations
+_demo_leaves = demo_leaves
 
 
 # --------------------------------------------------------------------------- fingerprints
@@ -156,17 +122,9 @@ def _stable_repr(obj) -> str:
     return re.sub(r" at 0x[0-9a-fA-F]+", "", repr(obj))
 
 
-def _hashable(obj):
-    try:
-        hash(obj)
-    except TypeError:
-        return ("id", id(obj))  # the cache entry keeps obj alive, so the id stays valid
-    return obj
-
-
 def clear_compiled_cache() -> None:
     """Forget the compiled chains of :func:`run_policywalk` (e.g. to bound memory)."""
-    _CACHE.clear()
+    policywalk_loop.clear_compiled()
 
 
 # --------------------------------------------------------------------------- compiled chain
@@ -180,78 +138,39 @@ class _Compiled(NamedTuple):
 
 
 def _compiled(model, problem, solver, kernel_options, leaves, model_kwargs, capacity):
-    """The jitted ``init`` and ``collect`` of one chain configuration (cached).
+    """The ``init`` and ``collect`` of one chain configuration.
 
     ``collect(state, demos, count, steps)`` runs ``count · steps`` iterations and records the
     state after every ``steps`` of them (``count ≤ capacity``); warm-up is ``count = 1`` with
-    the draw discarded. Both trip counts are dynamic, so one program serves every block size
-    and thinning, and every iteration of every run is computed by the same compiled step.
+    the draw discarded. Both are the programs of :mod:`birl.inference.policywalk_loop`,
+    compiled once per shape and static options: the problem's arrays, the demonstrations
+    and the trip counts are their arguments, so every block size, thinning and trial of a
+    setting (and, with a Gaussian reward prior, every prior) runs one compiled step.
     """
-    key = (
-        _hashable(model),
-        _hashable(solver),
-        _stable_repr(sorted(kernel_options.items())),
-        _problem_fingerprint(problem),
-        tuple((x.shape, x.dtype.str) for x in leaves),
-        _kwargs_fingerprint(model_kwargs),
-        int(capacity),
-    )
-    hit = _CACHE.get(key)
-    if hit is not None:
-        _CACHE.move_to_end(key)
-        return hit
+    del leaves  # the programs are keyed on the shapes of the arrays they are given
     kernel = PolicyWalk(model, solver=solver, **kernel_options)
     fields = tuple(f for f in kernel.default_fields if f != "z")
     kwargs = dict(model_kwargs)
 
-    def args(demo_leaves):
-        return (problem, _ArrayDemonstrations(*demo_leaves))
-
-    def init_state(rng_key, demo_leaves, num_warmup):
-        return kernel.init(rng_key, num_warmup, None, args(demo_leaves), kwargs)
-
-    def init_constants_eagerly(rng_key, demo_leaves, num_warmup):
-        # A kernel that reads its prior's constants with numpy (the Gaussian-process prior's
-        # precision) needs them concrete while ``init`` is traced.
-        with jax.ensure_compile_time_eval():
-            return init_state(rng_key, demo_leaves, num_warmup)
-
-    jitted = {"plain": jax.jit(init_state), "eager": jax.jit(init_constants_eagerly)}
-
     def init(rng_key, demo_leaves, num_warmup):
-        num_warmup = jnp.asarray(num_warmup, jnp.int32)
-        try:
-            return jitted["plain"](rng_key, demo_leaves, num_warmup)
-        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-            jitted["plain"] = jitted["eager"]
-            return jitted["plain"](rng_key, demo_leaves, num_warmup)
+        return policywalk_loop.init(kernel, rng_key, num_warmup, problem, demo_leaves, kwargs)
 
-    @jax.jit
     def collect(state, demo_leaves, count, steps):
-        model_args = args(demo_leaves)
+        state, acc, values = policywalk_loop.collect(
+            kernel,
+            state,
+            problem,
+            demo_leaves,
+            kwargs,
+            skip=0,
+            count=count,
+            steps=steps,
+            capacity=capacity,
+            fields=("z", *fields),
+        )
+        return state, acc, values[0], dict(zip(fields, values[1:]))
 
-        def step(_, carry):
-            st, acc = carry
-            st = kernel.sample(st, model_args, kwargs)
-            return st, acc + st.accept_prob
-
-        def draw(i, carry):
-            st, acc, rew, sts = carry
-            st, acc = lax.fori_loop(0, steps, step, (st, acc))
-            rew = {k: rew[k].at[i].set(v) for k, v in st.z.items()}
-            sts = {f: sts[f].at[i].set(getattr(st, f)) for f in fields}
-            return st, acc, rew, sts
-
-        rewards = {k: jnp.zeros((capacity, *jnp.shape(v)), v.dtype) for k, v in state.z.items()}
-        stats = {f: jnp.zeros((capacity,), jnp.asarray(getattr(state, f)).dtype) for f in fields}
-        carry = (state, jnp.zeros((), state.lp.dtype), rewards, stats)
-        return lax.fori_loop(0, count, draw, carry)
-
-    entry = _Compiled(kernel, problem, fields, init, collect, (model, solver))
-    _CACHE[key] = entry
-    while len(_CACHE) > _CACHE_SIZE:
-        _CACHE.popitem(last=False)
-    return entry
+    return _Compiled(kernel, problem, fields, init, collect, (model, solver))
 
 
 # --------------------------------------------------------------------------- state I/O

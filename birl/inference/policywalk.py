@@ -385,9 +385,11 @@ class PolicyWalk(MCMCKernel):
         Run it with ``numpyro.infer.MCMC(PolicyWalk(...), num_warmup=..., num_samples=...,
         num_chains=..., chain_method="sequential")``. Every iteration is recorded, accepted
         or repeated. ``progress_bar=False`` runs the whole chain in one compiled loop and is
-        much faster. Extra fields recorded by default: ``accept_prob``, ``is_accepted``,
-        ``lp``, ``solver_called``, ``num_switches``, ``num_solver_calls``, ``step_size``
-        (the mean lattice step), ``alpha_accept_prob``.
+        much faster; that loop is compiled once per shape and static options
+        (:mod:`birl.inference.policywalk_loop`), so a second ``run`` on a problem of the
+        same shapes compiles nothing. Extra fields recorded by default: ``accept_prob``,
+        ``is_accepted``, ``lp``, ``solver_called``, ``num_switches``, ``num_solver_calls``,
+        ``step_size`` (the mean lattice step), ``alpha_accept_prob``.
 
     .. note::
         A ``MultivariateNormal`` reward site (``birl_model(prior="gp")``) is scored
@@ -486,6 +488,43 @@ class PolicyWalk(MCMCKernel):
 
     def postprocess_fn(self, model_args, model_kwargs):
         return lambda z: z
+
+    # ------------------------------------------------------------------ compiled programs
+    def _sample_key(self):
+        """What :meth:`sample` depends on besides its arguments (a compiled step's key)."""
+        solver = self.solver
+        try:
+            hash(solver)
+        except TypeError:
+            solver = ("id", id(solver))
+        return (
+            type(self),
+            self._model,
+            solver,
+            self.per_state,
+            self.target_accept_prob,
+            self.redraw_prob,
+            self.shift_move,
+        )
+
+    def _init_key(self):
+        """What :meth:`init` depends on besides its arguments."""
+        return (
+            *self._sample_key(),
+            self.step_size,
+            self.adapt_step_size,
+            self.alpha_step_size,
+            self.max_step_size,
+        )
+
+    def _needs_eager_init(self, problem, demos, model_kwargs) -> bool:
+        """The reward site is a full Gaussian, read with NumPy in :meth:`init`."""
+        n, k = problem.num_states, problem.num_actions
+        kwargs = dict(model_kwargs, q_values=jnp.zeros((n, k), problem.transition.dtype))
+        seeded = numpyro.handlers.seed(self._model, jax.random.key(0))
+        tr = numpyro.handlers.trace(seeded).get_trace(problem, demos, **kwargs)
+        site = tr.get("reward")
+        return site is not None and isinstance(site["fn"], dist.MultivariateNormal)
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -910,3 +949,8 @@ def _maybe_refresh(gaussian: GaussianPrior, prior: GaussianPriorState, lp, rewar
 
     prior, lp, _ = lax.while_loop(lambda c: c[2], body, (prior, lp, due))
     return prior, lp
+
+
+# ``MCMC(PolicyWalk(...), progress_bar=False)`` runs its chains by the compiled programs of
+# :mod:`birl.inference.policywalk_loop` (imported for that effect).
+from birl.inference import policywalk_loop as _policywalk_loop  # noqa: E402, F401

@@ -16,6 +16,7 @@ tolerance is widened after a patience, so the loop always ends (:func:`policy_it
 from __future__ import annotations
 
 import warnings
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -181,6 +182,62 @@ def policy_iteration(
     if not base_tol >= 0:
         raise ValueError(f"tol must be a number >= 0; got {tol}")
     eps = float(jnp.finfo(reward.dtype).eps)
+    arrays, static = _problem_arrays(problem)
+    pol, it, switching, last_tol = _improvement_loop(
+        *arrays,
+        reward,
+        policy.astype(jnp.int32),
+        **static,
+        max_iter=max_iter,
+        patience=patience,
+        base_tol=base_tol,
+    )
+    value = policy_evaluation(problem, pol, reward)
+    converged = ~switching & (last_tol <= base_tol)
+    if not isinstance(converged, jax.core.Tracer) and not bool(converged):
+        warnings.warn(
+            f"policy iteration did not converge at tol={base_tol:g} in {int(it)} steps "
+            f"(max |V| = {float(jnp.max(jnp.abs(value))):.3g}, {reward.dtype} rounding noise "
+            f"≈ {eps * float(jnp.max(jnp.abs(value))):.2g}); the policy is optimal up to "
+            f"{float(last_tol):.3g} only. Rescale the reward or solve in float64",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    if full_output:
+        return PolicyIterationResult(pol, value, it, converged, last_tol)
+    return pol, value, it
+
+
+def _problem_arrays(problem: Problem):
+    """``(arrays, static)`` of the maths of ``problem``, for the module-level compiled loops.
+
+    The arrays enter the loops as traced arguments and the rest as static ones, so one
+    compilation serves every problem of a shape (and never a fresh closure per call).
+    """
+    arrays = (problem.transition, problem.neighbours, problem.local_transition)
+    return arrays, {"gamma": float(problem.gamma), "dense": bool(problem._dense)}
+
+
+@partial(jax.jit, static_argnames=("gamma", "dense", "max_iter", "patience", "base_tol"))
+def _improvement_loop(
+    transition,
+    neighbours,
+    local_transition,
+    reward,
+    policy,
+    *,
+    gamma,
+    dense,
+    max_iter,
+    patience,
+    base_tol,
+):
+    """The improvement loop of :func:`policy_iteration`: ``(policy, steps, switching, tol)``."""
+    problem = Problem._from_arrays(
+        transition, neighbours, local_transition, gamma=gamma, dense=dense
+    )
+    n = reward.shape[0]
+    eps = float(jnp.finfo(reward.dtype).eps)
     s = jnp.arange(n)
 
     def step_tol(v, it):
@@ -204,27 +261,14 @@ def policy_iteration(
         return carry[3] & (carry[2] < max_iter)
 
     init = (
-        policy.astype(jnp.int32),
+        policy,
         jnp.zeros(n, reward.dtype),
         0,
         jnp.array(True),
         jnp.asarray(base_tol, reward.dtype),
     )
     pol, _, it, switching, last_tol = lax.while_loop(cond, improve, init)
-    value = policy_evaluation(problem, pol, reward)
-    converged = ~switching & (last_tol <= base_tol)
-    if not isinstance(converged, jax.core.Tracer) and not bool(converged):
-        warnings.warn(
-            f"policy iteration did not converge at tol={base_tol:g} in {int(it)} steps "
-            f"(max |V| = {float(jnp.max(jnp.abs(value))):.3g}, {reward.dtype} rounding noise "
-            f"≈ {eps * float(jnp.max(jnp.abs(value))):.2g}); the policy is optimal up to "
-            f"{float(last_tol):.3g} only. Rescale the reward or solve in float64",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-    if full_output:
-        return PolicyIterationResult(pol, value, it, converged, last_tol)
-    return pol, value, it
+    return pol, it, switching, last_tol
 
 
 def value_iteration(problem: Problem, reward, *, tol: float = 1e-8, max_iter: int = 10_000):
@@ -233,6 +277,18 @@ def value_iteration(problem: Problem, reward, *, tol: float = 1e-8, max_iter: in
     Returns ``(V*, greedy policy)``.
     """
     reward = jnp.asarray(reward, dtype=problem.transition.dtype)
+    arrays, static = _problem_arrays(problem)
+    v = _value_iteration_loop(*arrays, reward, **static, tol=float(tol), max_iter=int(max_iter))
+    return v, jnp.argmax(problem.q_values(reward, v), axis=1).astype(jnp.int32)
+
+
+@partial(jax.jit, static_argnames=("gamma", "dense", "tol", "max_iter"))
+def _value_iteration_loop(
+    transition, neighbours, local_transition, reward, *, gamma, dense, tol, max_iter
+):
+    problem = Problem._from_arrays(
+        transition, neighbours, local_transition, gamma=gamma, dense=dense
+    )
 
     def body(carry):
         v, _, it = carry
@@ -244,7 +300,7 @@ def value_iteration(problem: Problem, reward, *, tol: float = 1e-8, max_iter: in
 
     v0 = jnp.zeros(problem.num_states, reward.dtype)
     v, _, _ = lax.while_loop(cond, body, (v0, jnp.array(jnp.inf, reward.dtype), 0))
-    return v, jnp.argmax(problem.q_values(reward, v), axis=1).astype(jnp.int32)
+    return v
 
 
 def optimal_q(problem: Problem, reward):

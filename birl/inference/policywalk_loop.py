@@ -1,0 +1,431 @@
+"""PolicyWalk's compiled chain programs: one compilation per shape and static options.
+
+A chain is a loop of :func:`~birl.inference.policywalk.policywalk_step` calls. Compiled as a
+closure over the problem and the demonstrations (what ``numpyro.infer.MCMC`` does: its
+``fori_collect`` wraps a fresh ``jit`` around a fresh loop body on every ``run``), every run
+compiles it anew. Here the loop is one module-level program (:func:`collect`) whose static
+arguments are the kernel's options, the model and its keyword arguments, and the static
+parts of the problem (``γ``, its layout, the action space); the problem's arrays, the
+demonstrations and the chain's state are traced arguments. Every chain of the same shapes
+and options reuses one compilation, in this process.
+
+* :func:`collect` runs ``skip`` iterations, then ``count`` blocks of ``steps`` iterations,
+  recording chosen fields of the state after each block.
+* :func:`init` is the kernel's ``init`` compiled the same way. A full-Gaussian reward prior
+  (``birl_model(prior="gp")``) is read from the model's site with NumPy (the precision in
+  float64), so that ``init`` runs eagerly; its compiled pieces are cached per shape too.
+* ``MCMC(PolicyWalk(...), progress_bar=False).run`` runs its chains through :func:`collect`:
+  the loop of ``numpyro.infer.mcmc`` is routed here for a PolicyWalk kernel (any other
+  kernel, a progress bar, a model argument that is not a ``(Problem, Demonstrations)`` pair,
+  or a run under a JAX transformation keeps numpyro's own loop). The draws are those of
+  numpyro's loop: the same iterations, recorded after the same ones.
+
+With the package's :func:`birl.models.birl_model` and a Gaussian reward prior, the step
+leaves the prior's site out (the kernel scores it incrementally from its state), so the
+features and the GP's hyperparameters do not enter the compiled step: the chains of every
+GP prior on one problem shape share one compilation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import inspect
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro.distributions as dist
+import numpyro.infer.mcmc as _numpyro_mcmc
+from jax import lax
+from numpyro.util import nested_attrgetter
+
+from birl.models.demonstrations import Demonstrations
+from birl.models.likelihood import birl_model
+from birl.models.problem import Problem
+
+__all__ = [
+    "ArrayDemonstrations",
+    "clear_compiled",
+    "collect",
+    "demo_leaves",
+    "init",
+    "problem_leaves",
+]
+
+
+# --------------------------------------------------------------------------- traced data
+@jax.tree_util.register_pytree_node_class
+class ArrayDemonstrations(Demonstrations):
+    """Demonstrations whose arrays may be JAX tracers, with a precomputed emission.
+
+    :func:`birl.models.log_likelihood` reads ``pairs()`` and ``log_emission(problem)``; this
+    subclass returns its stored ``(N·L, K)`` emission instead of recomputing it in NumPy, so
+    the demonstrations can be an argument of a compiled chain.
+    """
+
+    def __init__(self, states, actions, emission):  # noqa: D107 - bypasses numpy validation
+        object.__setattr__(self, "states", states)
+        object.__setattr__(self, "actions", actions)
+        object.__setattr__(self, "emission", emission)
+
+    def log_emission(self, problem):
+        return self.emission
+
+    def tree_flatten(self):
+        return (self.states, self.actions, self.emission), None
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        return cls(*children)
+
+
+def demo_leaves(problem: Problem, demos: Demonstrations):
+    """``(states, actions, emission)`` of ``demos`` as arrays (validated against ``problem``)."""
+    demos.validate(problem)
+    s, a = demos.pairs()
+    emission = np.asarray(demos.log_emission(problem))
+    dtype = problem.transition.dtype
+    actions = np.asarray(a, dtype=dtype if problem.is_continuous else np.int32)
+    return (np.asarray(s, np.int32), actions, emission.astype(dtype))
+
+
+class _ProblemStatic(NamedTuple):
+    gamma: float
+    dense: bool
+    action_space: Any
+    sigma: Any
+    features: Any
+
+
+def problem_leaves(problem: Problem):
+    """``(arrays, static)``: the problem's arrays (traced) and the rest (static)."""
+    arrays = (problem.transition, problem.neighbours, problem.local_transition, problem.means)
+    static = _ProblemStatic(
+        float(problem.gamma),
+        bool(problem._dense),
+        problem.action_space,
+        problem.sigma,
+        problem.features,
+    )
+    return arrays, static
+
+
+def _rebuild_problem(arrays, static: _ProblemStatic) -> Problem:
+    """A :class:`Problem` around (possibly traced) arrays, without validation."""
+    transition, neighbours, local_transition, means = arrays
+    p = object.__new__(Problem)
+    fields = {
+        "transition": transition,
+        "gamma": static.gamma,
+        "action_space": static.action_space,
+        "means": means,
+        "sigma": static.sigma,
+        "features": static.features,
+        "info": {},
+        "neighbours": neighbours,
+        "local_transition": local_transition,
+        "_dense": static.dense,
+    }
+    for name, value in fields.items():
+        object.__setattr__(p, name, value)
+    return p
+
+
+# --------------------------------------------------------------------------- static keys
+class _Static:
+    """A static ``jit`` argument compared by ``key`` that carries the objects it stands for.
+
+    The compiled program traces with the ``value`` of the first key it sees; an equal key
+    promises the same program.
+    """
+
+    __slots__ = ("key", "value")
+
+    def __init__(self, key, value):
+        self.key = key
+        self.value = value
+
+    def __hash__(self):
+        return hash(self.key)
+
+    def __eq__(self, other):
+        return isinstance(other, _Static) and self.key == other.key
+
+
+def _fingerprint(obj):
+    """A hashable description of ``obj`` by content (identity for unknown objects)."""
+    if obj is None or isinstance(obj, bool | int | float | complex | str):
+        return (type(obj).__name__, obj)
+    if isinstance(obj, np.ndarray | jax.Array | np.generic):
+        arr = np.ascontiguousarray(np.asarray(obj))
+        digest = hashlib.blake2b(arr.tobytes(), digest_size=16).hexdigest()
+        return ("array", arr.dtype.str, arr.shape, digest)
+    if isinstance(obj, tuple | list):
+        return (type(obj).__name__, tuple(_fingerprint(x) for x in obj))
+    if isinstance(obj, dict):
+        return ("dict", tuple(sorted((str(k), _fingerprint(v)) for k, v in obj.items())))
+    if isinstance(obj, dist.Distribution):
+        try:
+            leaves, aux = jax.tree_util.tree_flatten(obj)
+        except Exception:  # a distribution that is no pytree: compared by identity
+            return ("id", id(obj))
+        return ("dist", str(aux), tuple(_fingerprint(x) for x in leaves))
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        values = tuple(
+            (f.name, _fingerprint(getattr(obj, f.name))) for f in dataclasses.fields(obj) if f.init
+        )
+        return ("dataclass", type(obj), values)
+    try:
+        hash(obj)
+    except TypeError:
+        return ("id", id(obj))
+    return ("object", obj)
+
+
+def _leaves_gaussian_site_out(model) -> bool:
+    """The model reads the features and ``gp=`` for its reward site only (the package's)."""
+    return model is birl_model
+
+
+def _sample_spec(kernel, problem: Problem, model_kwargs: dict, gaussian: bool) -> _Static:
+    """The static argument of :func:`collect`: what the compiled step depends on."""
+    static = problem_leaves(problem)[1]
+    kwargs = dict(model_kwargs)
+    key_kwargs, key_features = kwargs, static.features
+    if gaussian and _leaves_gaussian_site_out(kernel.model):
+        # The step leaves the reward site out: its features and hyperparameters are unused.
+        key_kwargs = {k: v for k, v in kwargs.items() if k != "gp"}
+        key_features = None
+    key = (
+        kernel._sample_key(),
+        _fingerprint(key_kwargs),
+        static._replace(features=None),
+        _fingerprint(key_features),
+        gaussian,
+    )
+    return _Static(key, (kernel, kwargs, static))
+
+
+def _init_spec(kernel, problem: Problem, model_kwargs: dict) -> _Static:
+    static = problem_leaves(problem)[1]
+    kwargs = dict(model_kwargs)
+    key = (
+        kernel._init_key(),
+        _fingerprint(kwargs),
+        static._replace(features=None),
+        _fingerprint(static.features),
+    )
+    return _Static(key, (kernel, kwargs, static))
+
+
+# --------------------------------------------------------------------------- programs
+def _record(state, fields, remove_sites):
+    """The recorded fields of ``state`` (``"z"`` without ``remove_sites``), as a tuple."""
+    values = []
+    for name in fields:
+        v = nested_attrgetter(name)(state)
+        if name == "z" and remove_sites:
+            v = {k: x for k, x in v.items() if k not in remove_sites}
+        values.append(v)
+    return tuple(values)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _collect_program(spec, record, state, problem_arrays, demo_arrays, skip, count, steps):
+    kernel, kwargs, static = spec.value
+    capacity, fields, remove_sites = record
+    args = (_rebuild_problem(problem_arrays, static), ArrayDemonstrations(*demo_arrays))
+
+    def one(_, carry):
+        st, acc = carry
+        st = kernel.sample(st, args, kwargs)
+        return st, acc + st.accept_prob
+
+    def draw(i, carry):
+        st, acc, rows = carry
+        st, acc = lax.fori_loop(0, steps, one, (st, acc))
+        rows = jax.tree.map(lambda r, v: r.at[i].set(v), rows, _record(st, fields, remove_sites))
+        return st, acc, rows
+
+    def empty(x):
+        x = jnp.asarray(x)
+        return jnp.zeros((capacity, *x.shape), dtype=x.dtype) * x[None, ...]
+
+    rows = jax.tree.map(empty, _record(state, fields, remove_sites))
+    acc = jnp.zeros(jnp.shape(state.accept_prob), state.lp.dtype)
+    state, acc = lax.fori_loop(0, skip, one, (state, acc))
+    return lax.fori_loop(0, count, draw, (state, acc, rows))
+
+
+def collect(
+    kernel,
+    state,
+    problem: Problem,
+    demo_arrays,
+    model_kwargs: dict,
+    *,
+    skip,
+    count,
+    steps,
+    capacity: int,
+    fields: tuple,
+    remove_sites: tuple = (),
+):
+    """Run a chain: ``skip`` iterations, then ``count`` blocks of ``steps`` iterations.
+
+    Returns ``(state, accept_sum, rows)``: the last state, the sum of ``accept_prob`` over
+    all iterations run, and per field of ``fields`` (attribute names of the state, dotted
+    for nested ones; ``"z"`` drops ``remove_sites``) an array of ``capacity`` rows, row
+    ``i < count`` the field after block ``i`` (rows past ``count`` are zeros). ``skip``,
+    ``count`` and ``steps`` are traced: one compilation serves every run length.
+    """
+    gaussian = getattr(state, "gaussian", None) is not None
+    spec = _sample_spec(kernel, problem, model_kwargs, gaussian)
+    record = (int(capacity), tuple(fields), tuple(remove_sites))
+    arrays = problem_leaves(problem)[0]
+    i32 = functools.partial(jnp.asarray, dtype=jnp.int32)
+    demo_arrays = tuple(jnp.asarray(x) for x in demo_arrays)
+    return _collect_program(
+        spec, record, state, arrays, demo_arrays, i32(skip), i32(count), i32(steps)
+    )
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _init_program(spec, rng_key, problem_arrays, demo_arrays, num_warmup):
+    kernel, kwargs, static = spec.value
+    args = (_rebuild_problem(problem_arrays, static), ArrayDemonstrations(*demo_arrays))
+    return kernel.init(rng_key, num_warmup, None, args, kwargs)
+
+
+def init(kernel, rng_key, num_warmup, problem: Problem, demo_arrays, model_kwargs: dict):
+    """The kernel's initial state, compiled once per shape and options.
+
+    A model whose reward site needs concrete values while it is traced (a full-Gaussian
+    prior read with NumPy) is initialised eagerly instead.
+    """
+    num_warmup = jnp.asarray(num_warmup, jnp.int32)
+    demo_arrays = tuple(jnp.asarray(x) for x in demo_arrays)
+    args = (problem, ArrayDemonstrations(*demo_arrays))
+    if kernel._needs_eager_init(problem, args[1], model_kwargs):
+        return kernel.init(rng_key, num_warmup, None, args, dict(model_kwargs))
+    spec = _init_spec(kernel, problem, model_kwargs)
+    arrays = problem_leaves(problem)[0]
+    return _init_program(spec, rng_key, arrays, demo_arrays, num_warmup)
+
+
+def clear_compiled() -> None:
+    """Forget the compiled chain programs (e.g. to bound memory)."""
+    _collect_program.clear_cache()
+    _init_program.clear_cache()
+
+
+# --------------------------------------------------------------------------- MCMC's loop
+_NUMPYRO_FORI_COLLECT = getattr(
+    _numpyro_mcmc.fori_collect, "_numpyro_fori_collect", _numpyro_mcmc.fori_collect
+)
+
+
+def _under_transform() -> bool:
+    from jax._src.core import trace_state_clean
+
+    return not trace_state_clean()
+
+
+def _mcmc_plan(body_fun, init_val, transform, progbar, return_last_val):
+    """``(kernel, state, args, kwargs, fields, remove_sites)`` when MCMC runs a PolicyWalk
+    chain that :func:`collect` can run, else ``None``."""
+    if progbar or not return_last_val or _under_transform():
+        return None
+    if not isinstance(body_fun, functools.partial):
+        return None
+    if getattr(body_fun.func, "__name__", "") != "_sample_fn_nojit_args":
+        return None
+    kernel = body_fun.keywords.get("sampler")
+    if not callable(getattr(kernel, "_sample_key", None)):
+        return None
+    if type(kernel).postprocess_fn is not _kernel_postprocess(kernel):
+        return None
+    args, kwargs = body_fun.keywords.get("args"), body_fun.keywords.get("kwargs")
+    if not (
+        isinstance(args, tuple)
+        and len(args) == 2
+        and isinstance(args[0], Problem)
+        and isinstance(args[1], Demonstrations)
+        and isinstance(kwargs, dict)
+        and not ({"problem", "demos"} & set(kwargs))
+    ):
+        return None
+    try:
+        names = inspect.getclosurevars(transform).nonlocals
+        fields, remove_sites = names["collect_fields"], names["remove_sites"]
+        post = names["postprocess_fn"]
+        owner = inspect.getclosurevars(post.func).nonlocals.get("self")
+    except (KeyError, TypeError, AttributeError):
+        return None
+    if owner is None or getattr(owner, "postprocess_fn", True) is not None:
+        return None
+    if not (isinstance(init_val, tuple) and len(init_val) == 1):
+        return None
+    return kernel, init_val[0], args, kwargs, tuple(fields), tuple(remove_sites)
+
+
+def _kernel_postprocess(kernel):
+    from birl.inference.policywalk import PolicyWalk
+
+    return PolicyWalk.postprocess_fn if isinstance(kernel, PolicyWalk) else None
+
+
+def _fori_collect(
+    lower,
+    upper,
+    body_fun,
+    init_val,
+    transform=lambda x: x,
+    progbar=True,
+    progress_rate=None,
+    return_last_val=False,
+    collection_size=None,
+    thinning=1,
+    **progbar_opts,
+):
+    """numpyro's ``fori_collect``, run by :func:`collect` for a PolicyWalk chain."""
+    plan = _mcmc_plan(body_fun, init_val, transform, progbar, return_last_val)
+    if plan is None:
+        return _NUMPYRO_FORI_COLLECT(
+            lower,
+            upper,
+            body_fun,
+            init_val,
+            transform=transform,
+            progbar=progbar,
+            progress_rate=progress_rate,
+            return_last_val=return_last_val,
+            collection_size=collection_size,
+            thinning=thinning,
+            **progbar_opts,
+        )
+    kernel, state, (problem, demos), kwargs, fields, remove_sites = plan
+    rows = (upper - lower) // thinning
+    capacity = rows if collection_size is None else collection_size
+    last, _, values = collect(
+        kernel,
+        state,
+        problem,
+        demo_leaves(problem, demos),
+        kwargs,
+        skip=lower + (upper - lower) % thinning,
+        count=rows,
+        steps=thinning,
+        capacity=capacity,
+        fields=fields,
+        remove_sites=remove_sites,
+    )
+    collection = list(values) if len(fields) > 1 else values[0]
+    return collection, (last,)
+
+
+_fori_collect._numpyro_fori_collect = _NUMPYRO_FORI_COLLECT
+_numpyro_mcmc.fori_collect = _fori_collect

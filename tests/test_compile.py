@@ -1,0 +1,132 @@
+"""A second PolicyWalk run on a problem of the same shapes compiles nothing."""
+
+import contextlib
+
+import _chains
+import jax
+import jax.numpy as jnp
+import numpy as np
+from numpyro.infer import MCMC
+
+from birl.experiments.checkpoint import run_policywalk
+from birl.experiments.converge import run_until_converged
+from birl.inference import ExactSolver, PolicyWalk
+from birl.models import birl_model
+from birl.models.gp_prior import GPPrior
+
+BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
+
+
+@contextlib.contextmanager
+def compilations():
+    """The names of the XLA programs compiled inside the block (a list, filled on exit)."""
+    names = []
+
+    def listen(event, duration, **kwargs):
+        if event == BACKEND_COMPILE:
+            names.append(kwargs.get("fun_name", "?"))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield names
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+
+
+def _mcmc(problem, demos, key, **kw):
+    mcmc = MCMC(
+        PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5),
+        num_warmup=30,
+        num_samples=40,
+        num_chains=2,
+        chain_method="sequential",
+        progress_bar=False,
+    )
+    mcmc.run(jax.random.key(key), problem, demos, **kw)
+    return np.asarray(mcmc.get_samples()["reward"])
+
+
+def test_second_mcmc_run_compiles_nothing():
+    problem, demos = _chains.tabular_instance(seed=0)
+    first = _mcmc(problem, demos, 0, alpha=2.0)
+    other, other_demos = _chains.tabular_instance(seed=1)  # same shapes, other numbers
+    with compilations() as names:
+        second = _mcmc(other, other_demos, 1, alpha=2.0)
+        again = _mcmc(problem, demos, 0, alpha=2.0)
+    assert names == []
+    assert not np.array_equal(first, second)
+    np.testing.assert_array_equal(first, again)
+
+
+def test_mcmc_run_of_another_shape_or_option_compiles_anew():
+    problem, demos = _chains.tabular_instance(seed=0)
+    _mcmc(problem, demos, 0, alpha=2.0)
+    with compilations() as names:
+        _mcmc(problem, demos, 0, alpha=3.0)  # a model constant: another program
+    assert any("collect" in n for n in names)
+
+
+def _run(problem, demos, key, **kw):
+    kw = {"alpha": 2.0, **kw}
+    return run_policywalk(
+        birl_model,
+        problem,
+        demos,
+        rng_key=jax.random.key(key),
+        num_warmup=30,
+        num_samples=40,
+        num_chains=2,
+        step_size=0.5,
+        **kw,
+    )
+
+
+def test_second_run_policywalk_compiles_nothing():
+    problem, demos = _chains.tabular_instance(seed=0)
+    _run(problem, demos, 0)
+    other, other_demos = _chains.tabular_instance(seed=2)
+    with compilations() as names:
+        run = _run(other, other_demos, 3)
+    assert names == []
+    assert run.reward.shape == (2, 40, 3)
+
+
+def test_gp_prior_chains_share_one_compilation():
+    # Each trial of a GP sweep has its own features and hyperparameters: data of the chain.
+    features = np.array([[0.0], [0.5], [2.0]])
+    problem, demos = _chains.tabular_instance(seed=0, features=features)
+    gp = GPPrior(lengthscales=1.0, variance=0.3, jitter=0.1)
+    _run(problem, demos, 0, prior="gp", gp=gp)
+    other, other_demos = _chains.tabular_instance(seed=1, features=features[::-1] * 2.0)
+    gp2 = GPPrior(lengthscales=0.7, variance=0.5, jitter=0.2)
+    with compilations() as names:
+        run = _run(other, other_demos, 1, prior="gp", gp=gp2)
+    assert [n for n in names if "collect" in n] == []
+    # The chain scores the second prior, not the first: its lp is the full log density.
+    kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5)
+    st = kernel.init(jax.random.key(0), 0, None, (other, other_demos), {"prior": "gp", "gp": gp2})
+    p = gp2.precision(other.features)
+    np.testing.assert_allclose(st.gaussian.precision, p, rtol=1e-5, atol=1e-5)
+    assert run.reward.shape == (2, 40, 3)
+
+
+def test_second_run_until_converged_compiles_nothing():
+    problem, demos = _chains.tabular_instance(seed=0)
+    kw = dict(num_warmup=50, num_samples=100, max_samples=400, thinning=2, step_size=0.5)
+    kw.update(alpha=2.0, warn=False)
+    run_until_converged(birl_model, problem, demos, rng_key=jax.random.key(0), **kw)
+    with compilations() as names:
+        out = run_until_converged(birl_model, problem, demos, rng_key=jax.random.key(1), **kw)
+    assert names == []
+    assert out.run.reward.shape[0] == 4
+
+
+def test_policy_iteration_compiles_once_per_shape():
+    from birl.models import Problem, policy_iteration
+
+    rng = np.random.default_rng(0)
+    problems = [Problem.from_tabular(rng.dirichlet(np.ones(5), (5, 3)), 0.9) for _ in range(2)]
+    policy_iteration(problems[0], jnp.arange(5.0))
+    with compilations() as names:
+        policy_iteration(problems[1], -jnp.arange(5.0))
+    assert not any("loop" in n or "while" in n for n in names)

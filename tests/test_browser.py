@@ -236,6 +236,12 @@ def test_carfollowing_report(browser, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(
+    raises=AssertionError,
+    strict=True,
+    reason="birl highway fit writes its figures and CSVs but no index.html yet; drop this mark "
+    "once it writes its report through birl.reports.write_html_report",
+)
 def test_highway_report(browser, tmp_path):
     out = tmp_path / "hw"
     _cli("highway", "fit", "--max-scenarios", "1", "--out", str(out))

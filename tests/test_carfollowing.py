@@ -388,7 +388,7 @@ def cli_fit(tmp_path_factory):
     df.loc[df["pair_id"].isin(ids[3:])].to_csv(test, index=False)
     argv = ["carfollowing", "fit", "--train", str(train), "--test", str(test), "--out",
             str(d / "fit"), "--samples", "40", "--max-samples", "40", "--warmup", "20",
-            "--idm-starts", "2", "--seed", "3", "--no-progress"]  # fmt: skip
+            "--idm-starts", "1", "--seed", "3", "--no-progress"]  # fmt: skip
     main(argv)  # the chains' NotConvergedWarning is printed as one "warning:" line
     return d, train, test
 
@@ -425,7 +425,7 @@ def test_no_test_pair_enters_the_fit(cli_fit, tmp_path):
     bad["local_y"] = bad["local_y"] + rng.normal(0, 0.5, len(bad))
     bad["preceding_acc"] = -bad["preceding_acc"]
     with pytest.warns(UserWarning, match="NOT CONVERGED"):
-        res = run_carfollowing(tmp_path / "again", train=train, test=bad, seed=3, idm_starts=2,
+        res = run_carfollowing(tmp_path / "again", train=train, test=bad, seed=3, idm_starts=1,
                                birl=DrivingBIRLConfig(**TINY, progress=False))  # fmt: skip
     assert (tmp_path / "again" / "fit.json").read_text() == (d / "fit" / "fit.json").read_text()
     with np.load(d / "fit" / "fit.npz") as a, np.load(tmp_path / "again" / "fit.npz") as b:

@@ -368,7 +368,10 @@ def _write_report(out: Path, *, title: str, intro: str, fit: CarFollowingFit, su
                                                       "rhat_threshold", "ess_threshold",
                                                       "detail") if k in conv}  # fmt: skip
     if "links" in params:
-        kwargs["links"] = [("metrics.csv", "metrics.csv"), ("summary.csv", "summary.csv")]
+        names = [("per-segment metrics", "metrics.csv"), ("summary per method", "summary.csv"),
+                 ("saved fit: choices, IDM, convergence", "fit.json"),
+                 ("saved fit: arrays (reward draws, policies)", "fit.npz")]  # fmt: skip
+        kwargs["links"] = [(label, name) for label, name in names if (out / name).is_file()]
     return Path(write_html_report(out, title=title, sections=sections, intro=intro, **kwargs))
 
 

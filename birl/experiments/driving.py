@@ -110,9 +110,10 @@ def thinning_for(num_samples: int, most: int = 10) -> int:
     return max(t for t in range(1, int(most) + 1) if n % t == 0 and n // t >= 4)
 
 
-def policy_actions(transition, gamma: float, reward, means, alpha: float):
-    """``(Q* (S, K), optimal candidate (S,), Boltzmann mean action (S,))`` of one reward."""
-    q = optimal_q_numpy(transition, gamma, reward)
+def policy_actions(transition, gamma: float, reward, means, alpha: float, policy=None):
+    """``(Q* (S, K), optimal candidate (S,), Boltzmann mean action (S,))`` of one reward
+    (policy iteration started from ``policy``, default candidate 0)."""
+    q = optimal_q_numpy(transition, gamma, reward, policy=policy)
     z = alpha * (q - q.max(1, keepdims=True))
     p = np.exp(z) / np.exp(z).sum(1, keepdims=True)
     return q, q.argmax(1), p @ np.asarray(means, dtype=float)
@@ -292,7 +293,11 @@ def fit_birl(
     if config.predictive_draws:
         pick = np.unique(np.linspace(0, len(flat) - 1, int(config.predictive_draws)).astype(int))
         predictive = np.mean(
-            [policy_actions(t, problem.gamma, flat[i], means, config.alpha)[2] for i in pick], 0
+            [
+                policy_actions(t, problem.gamma, flat[i], means, config.alpha, policy)[2]
+                for i in pick
+            ],
+            0,
         )
     return BIRLFit(draws=draws, reward_mean=mean, reward_std=flat.std(0), q=q, policy=policy,
                    action=means[policy], boltzmann_action=boltzmann,

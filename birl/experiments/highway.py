@@ -234,7 +234,7 @@ def run_highway_demo(out_dir, *, data=None, max_scenarios: int = 3, seed: int = 
     birl = DrivingBIRLConfig(num_warmup=num_warmup, num_samples=num_samples, alpha=alpha,
                              max_samples=4 * num_samples if max_samples is None else max_samples,
                              num_chains=num_chains, thinning=thinning_for(num_samples),
-                             predictive_draws=50,
+                             predictive_draws=20,
                              progress=bool(progress))  # fmt: skip
     keys = jax.random.split(jax.random.key(seed), len(chosen))
     results, figures, fit_rows = [], [], []

@@ -647,6 +647,7 @@ def test_convergence_banner_of_a_summary_and_nan():
     assert banner["state"] == "ok" and f"{summary.rhat_max:.3f}" in banner["text"]
     run = types.SimpleNamespace(summary=summary)  # what a ConvergedRun offers
     assert convergence_banner(run) == banner
+    assert convergence_banner(dict(summary._asdict(), converged=np.True_))["state"] == "ok"
     nan = dict(summary._asdict(), rhat_max=float("nan"))
     assert convergence_banner(nan)["state"] == "bad"  # a missing R-hat is not a pass
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path, PurePosixPath
 
+import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure as MplFigure
 
@@ -284,7 +285,7 @@ def convergence_banner(convergence) -> dict | None:
             f"{', '.join(_CONVERGENCE_KEYS)} and optionally detail"
         )
     converged = values["converged"]
-    if not isinstance(converged, bool) and type(converged).__name__ != "bool_":
+    if not isinstance(converged, bool | np.bool_):
         raise TypeError(
             f"convergence['converged'] must be a bool; got {type(converged).__name__} {converged!r}"
         )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -465,3 +467,23 @@ def test_evaluate_errors(cli_fit, tmp_path, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert "p.csv: missing columns ['preceding_vel']" in err
+
+
+@pytest.mark.slow
+def test_crossvalidation_scores_every_pair_once(tmp_path):
+    from birl.experiments.carfollowing import crossvalidate_carfollowing
+    from birl.experiments.driving import DrivingBIRLConfig
+
+    df = few_pairs(4, seconds=15.0)
+    birl = DrivingBIRLConfig(**TINY, predictive_draws=0, progress=False)
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):
+        res = crossvalidate_carfollowing(tmp_path, pairs=df, folds=2, birl=birl, idm_starts=1,
+                                         idm_max_nfev=5)  # fmt: skip
+    m = pd.read_csv(tmp_path / "metrics.csv")
+    assert sorted(m["fold"].unique()) == [0, 1]
+    assert m.groupby("segment_id")["fold"].nunique().eq(1).all()  # each pair in one fold
+    assert set(m["segment_id"]) == set(df["pair_id"])
+    for k in (0, 1):
+        train_ids = json.loads((tmp_path / f"fold-{k}" / "fit.json").read_text())["train_ids"]
+        assert not set(train_ids) & set(m.loc[m["fold"] == k, "segment_id"])
+    assert (tmp_path / "summary.csv").is_file() and "2-fold" in res.notes

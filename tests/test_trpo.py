@@ -282,9 +282,11 @@ def test_walk_columns_recover_offsets(rng):
 # ---------------------------------------------------------------------------- TRPO updates
 def test_every_accepted_update_satisfies_kl_bound(small):
     problem, sim, reward = small
-    cfg = TRPOConfig(**TINY | dict(cold_iterations=15, init_policy="random"))
+    # explore_fraction=0: the recorded parameters are the line search's (the std floor of a
+    # cold solve only lowers the KL of a step, see TRPOConfig.explore_fraction)
+    cfg = TRPOConfig(**TINY | dict(cold_iterations=15, init_policy="random", explore_fraction=0.0))
     res = trpo_solve(problem, sim, reward, config=cfg, seed=1, record=True)
-    x = policy_inputs(problem)
+    x = policy_inputs(problem, cfg)
     accepted = [r for r in res.history if r.accepted]
     assert len(accepted) >= 10
     for r in accepted:
@@ -356,7 +358,7 @@ def test_warm_start_from_optimal_policy_changes_little_and_is_fast():
     cold = trpo_solve(problem, sim, reward, config=cfg, seed=0)
     warm = trpo_solve(problem, sim, reward, config=cfg, seed=1, params=cold.params, record=True)
     assert warm.seconds < 0.3 * cold.seconds
-    x = policy_inputs(problem)
+    x = policy_inputs(problem, cfg)
     mu0, mu1 = (mlp_forward(p, x, cfg.hidden_sizes, np.tanh) for p in (cold.params, warm.params))
     assert np.max(np.abs(mu1 - mu0)) < 0.3  # radians, in every state
     l0, l1 = cold.params[-1], warm.params[-1]
@@ -375,7 +377,7 @@ def test_warm_start_from_optimal_policy_changes_little_and_is_fast():
 def test_nonfinite_parameters_raise_divergence_error(small):
     problem, sim, reward = small
     cfg = TRPOConfig(**TINY)
-    n_params = num_parameters(2, cfg.hidden_sizes)
+    n_params = num_parameters(policy_inputs(problem, cfg).shape[1], cfg.hidden_sizes)
     with pytest.raises(TRPODivergenceError, match="warm-start parameters are not finite"):
         trpo_solve(problem, sim, reward, config=cfg, seed=0, params=np.full(n_params, np.nan))
     # From inside the jitted kernel the error crosses the host callback with its message (a

@@ -211,18 +211,20 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
             "NaN or infinite entries"
         )
     gamma = problem.gamma if config.discount is None else config.discount
-    x = torch.as_tensor(tk.policy_inputs(problem), dtype=torch.float64)
+    x = torch.as_tensor(tk.policy_inputs(problem, config), dtype=torch.float64)
     rng, torch_seed = _seeds(config, seed, 0)
     gen = torch.Generator().manual_seed(torch_seed)
     (c, w), space = tk.action_scale(problem.action_space), problem.action_space
     if params is None:
+        n_iter = config.cold_iterations if iterations is None else int(iterations)
         log_std = config.init_log_std
         if log_std is None and config.init_policy == "lifted":
             log_std = math.log(problem.sigma / w)
         theta = init_params(x.shape[1], config, gen, log_std)
+        log_std0 = float(theta[-1])
+        explore = config.explore_fraction * n_iter
         if config.init_policy == "lifted":
             theta = fit_means(theta, x, problem, lifted_optimal_means(problem, r), config)
-        n_iter = config.cold_iterations if iterations is None else int(iterations)
     else:
         p = np.asarray(params, dtype=float)
         n_params = tk.num_parameters(x.shape[1], config.hidden_sizes)
@@ -232,6 +234,7 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
             raise _diverged("the warm-start parameters are not finite", 0)
         theta = torch.as_tensor(p, dtype=torch.float64).clone()
         n_iter = config.warm_iterations if iterations is None else int(iterations)
+        explore = 0.0
         if targets is not None:
             theta = _improve(theta, x, problem, np.asarray(targets, dtype=float), config)
     act, n_mc = _activation(config), config.policy_samples
@@ -263,24 +266,37 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
                     theta = theta if v.mean() >= last[1] else last[0]
                     break
                 last = (theta, float(v.mean()))
-            states, u, nxt = tk.rollouts(problem, simulator, mean_u, std_u, config, rng)
-            if critic is not None:
-                if it == 0:  # pre-fit to the first batch's truncated Monte Carlo returns
-                    critic.fit(states, tk.gae(r[states], gamma, 1.0))
-                v = critic.values()
-                if not np.all(np.isfinite(v)):
-                    raise _diverged("the critic's value is not finite", it)
-            elif not early:
-                v = policy_value(mean_u, std_u, rng, it)
-            adv = tk.gae(r[states] + gamma * v[nxt] - v[states], gamma, config.gae_lambda)
-            if critic is not None:
-                critic.fit(states, adv + v[states])
+            if config.sampling == "vine" and critic is None:
+                if not early:
+                    v = policy_value(mean_u, std_u, rng, it)
+                states, u, adv = tk.vine_batch(
+                    problem, simulator, r, v, mean_u, std_u, config, rng, gamma=gamma,
+                    action_rows=getattr(policy_transition, "action_rows", None),
+                )  # fmt: skip
+            else:
+                states, u, nxt = tk.rollouts(problem, simulator, mean_u, std_u, config, rng)
+                if critic is not None:
+                    if it == 0:  # pre-fit to the first batch's truncated Monte Carlo returns
+                        critic.fit(states, tk.gae(r[states], gamma, 1.0))
+                    v = critic.values()
+                    if not np.all(np.isfinite(v)):
+                        raise _diverged("the critic's value is not finite", it)
+                elif not early:
+                    v = policy_value(mean_u, std_u, rng, it)
+                adv = tk.gae(r[states] + gamma * v[nxt] - v[states], gamma, config.gae_lambda)
+                if critic is not None:
+                    critic.fit(states, adv + v[states])
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
             before, flat = theta, states.reshape(-1)
             theta, *step = trpo_step(
                 theta, x, flat, torch.as_tensor(u.reshape(-1)), torch.as_tensor(adv.reshape(-1)),
                 config, iteration=it,
             )  # fmt: skip
+            if explore and it + 1 < explore:  # the cold solve's std floor (TRPOConfig)
+                floor = log_std0 + math.log(1.0 - (it + 1) / explore)
+                if float(theta[-1]) < floor:
+                    theta = theta.clone()
+                    theta[-1] = floor
             extra = {}
             if record:
                 extra = dict(
@@ -343,8 +359,8 @@ class TRPOSolver:
     >>> cfg = TRPOConfig(hidden_sizes=(8,), batch_size=200, cold_iterations=5)
     >>> solver = TRPOSolver(sim, config=cfg)
     >>> state = solver.init(problem, np.array([0., 0., 1.]), jax.random.key(0))
-    >>> state.value.shape, state.params.shape
-    ((3,), (42,))
+    >>> state.value.shape, state.params.shape  # inputs: 3 features + 3 one-hot states
+    ((3,), (66,))
     >>> q1 = solver.q_function(problem, np.array([0., 0., 1.]), seed=7)
     >>> _ = solver.q_function(problem, np.array([1., 0., 0.]), seed=7)
     >>> bool(np.array_equal(q1, solver.q_function(problem, np.array([0., 0., 1.]), seed=7)))
@@ -539,7 +555,8 @@ class TRPOSolver:
         if rng_key is None:
             raise TypeError("TRPOSolver.init needs a JAX PRNG key (rng_key=jax.random.key(0))")
         reward = jnp.asarray(reward, problem.transition.dtype)
-        n_params = tk.num_parameters(tk.policy_inputs(problem).shape[1], self.config.hidden_sizes)
+        n_inputs = tk.policy_inputs(problem, self.config).shape[1]
+        n_params = tk.num_parameters(n_inputs, self.config.hidden_sizes)
         seed = self.seed_from_key(rng_key)
         params = jnp.zeros((n_params,), reward.dtype)
         return self._resolve(problem, params, reward, seed, warm=False)[0]

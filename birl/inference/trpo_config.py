@@ -13,12 +13,21 @@ import numpy as np
 
 from birl.inference.random_walk import expected_range
 
-__all__ = ["ACTIVATIONS", "ADVANTAGES", "INIT_POLICIES", "RESOLVES", "TRPOConfig", "walk_reach"]
+__all__ = [
+    "ACTIVATIONS",
+    "ADVANTAGES",
+    "INIT_POLICIES",
+    "RESOLVES",
+    "SAMPLINGS",
+    "TRPOConfig",
+    "walk_reach",
+]
 
 ACTIVATIONS = ("tanh", "relu")
 ADVANTAGES = ("model", "critic")
 INIT_POLICIES = ("lifted", "random")
 RESOLVES = ("scratch", "warm")
+SAMPLINGS = ("vine", "paths")
 
 
 def _is_int(v) -> bool:
@@ -30,18 +39,22 @@ _CHOICES = {
     "init_policy": INIT_POLICIES,
     "advantage": ADVANTAGES,
     "resolve": RESOLVES,
+    "sampling": SAMPLINGS,
 }
 _INTEGERS = dict.fromkeys(
     ("init_fit_iterations", "improve_fit_iterations", "cg_iters", "max_backtracks",
      "batch_size", "horizon",
-     "critic_iterations", "walk_steps", "policy_samples", "cache_samples", "refresh_every"),
+     "critic_iterations", "walk_steps", "policy_samples", "cache_samples", "refresh_every",
+     "vine_actions", "vine_samples"),
     1,
-) | {"cold_iterations": 0, "warm_iterations": 0, "seed": 0, "memo_size": 0}  # fmt: skip
+) | {"cold_iterations": 0, "warm_iterations": 0, "seed": 0, "memo_size": 0,
+       "onehot_max_states": 0}  # fmt: skip
 _NUMBERS = {  # name: (low, high, brackets)
     "init_log_std": (-10.0, 5.0, "[]"),
     "max_kl": (0.0, math.inf, "()"),
     "cg_damping": (0.0, math.inf, "[)"),
     "backtrack_ratio": (0.0, 1.0, "()"),
+    "explore_fraction": (0.0, 1.0, "[]"),
     "gae_lambda": (0.0, 1.0, "[]"),
     "discount": (0.0, 1.0, "[)"),
     "staleness_tol": (0.0, math.inf, "[)"),
@@ -74,8 +87,21 @@ class TRPOConfig:
     action interval."""
     init_log_std: float | None = None
     """Initial log standard deviation ``ℓ`` of the normalised action ``u``; ``None``: the
-    lifted candidates' ``σ`` with ``init_policy="lifted"``, ``0`` (std 1, as garage) with
-    ``"random"``."""
+    lifted candidates' ``σ`` with ``init_policy="lifted"``, ``0.5`` with ``"random"`` (std
+    1.65 rad on a circle: the first iterations see most of the circle from every state; at
+    garage's 0, states whose best angle lies opposite the initial mean stall)."""
+    explore_fraction: float = 0.8
+    """A cold solve holds the policy's std above a floor that falls linearly from its initial
+    value to 0 over the first ``explore_fraction`` of ``cold_iterations``: the Gaussian
+    smooths the piecewise-constant ``Q(s, a)`` of an angle over a wide arc first and narrows
+    it gradually, so a state's mean is not caught on a plateau of a sector before it has
+    seen the better ones (a step that lowers the std below the floor is cut back to it,
+    which only shrinks its KL). ``0``: no floor."""
+    onehot_max_states: int = 256
+    """Append one-hot state indicators to the standardised features as network inputs when
+    the problem has at most this many states, so that each state's mean can move on its own
+    (with features alone, states far from a second goal copied the first goal's heading);
+    ``0``: features only."""
     init_fit_iterations: int = 200
     """L-BFGS iterations of the ``"lifted"`` behaviour-cloning fit."""
     max_kl: float = 0.01
@@ -92,8 +118,26 @@ class TRPOConfig:
     """GAE(λ) parameter of the advantage estimate."""
     discount: float | None = None
     """Discount of the rollouts' returns; ``None`` uses ``problem.gamma``."""
+    sampling: str = "vine"
+    """TRPO's batch (Schulman et al. 2015, §5). ``"vine"`` (default): every state, with
+    ``vine_actions`` actions drawn from the policy at each, scored by the model's one-step
+    ``Q^π(s, a) = R(s) + γ E[V^π(s') | s, a]`` (in closed form where the domain gives it,
+    else ``vine_samples`` simulator draws) less the state's mean over its actions; the
+    trust region and the surrogate weight the states uniformly. ``"paths"``: the single-path
+    batch of ``batch_size // horizon`` rollouts from uniform starts with GAE advantages."""
+    vine_actions: int = 32
+    """Actions per state of the ``"vine"`` batch."""
+    vine_samples: int = 16
+    """Simulator draws per action for ``E[V^π(s') | s, a]`` of the ``"vine"`` batch when no
+    closed form is known."""
+    state_advantages: bool = True
+    """``"vine"``: divide each state's advantages by their sd (plus a tenth of the mean sd
+    over states), so every state's mean gets an equal share of the step — states far from
+    the reward, whose advantages are ``γ^distance`` smaller, move as surely as the near ones;
+    ``False``: one scale for the whole batch."""
     batch_size: int = 5000
-    """Simulator steps per TRPO iteration (``batch_size // horizon`` parallel rollouts)."""
+    """Simulator steps per TRPO iteration of the ``"paths"`` batch (``batch_size // horizon``
+    parallel rollouts)."""
     horizon: int = 20
     """Steps per rollout, from a uniformly drawn start state."""
     cold_iterations: int = 100
@@ -180,7 +224,7 @@ class TRPOConfig:
                 raise ValueError(
                     f"{name} must be a number in {brackets[0]}{lo}, {hi}{brackets[1]}; got {v!r}"
                 )
-        for name in ("staleness_baseline", "warm_improvement"):
+        for name in ("staleness_baseline", "warm_improvement", "state_advantages"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be a bool; got {getattr(self, name)!r}")
         if self.batch_size < self.horizon:

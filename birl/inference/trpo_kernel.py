@@ -56,6 +56,7 @@ from birl.inference.trpo_config import (
     ADVANTAGES,
     INIT_POLICIES,
     RESOLVES,
+    SAMPLINGS,
     TRPOConfig,
     _is_int,
     walk_reach,
@@ -67,6 +68,7 @@ __all__ = [
     "ADVANTAGES",
     "INIT_POLICIES",
     "RESOLVES",
+    "SAMPLINGS",
     "TRPOConfig",
     "TRPOPolicyState",
     "action_scale",
@@ -84,6 +86,7 @@ __all__ = [
     "rank_one_update",
     "refresh_values",
     "rollouts",
+    "vine_batch",
     "sparse_expect",
     "sparse_rows",
     "staleness_gap",
@@ -167,13 +170,21 @@ def mlp_forward(params, x, hidden_sizes, activation: Callable):
     return h[:, 0]
 
 
-def policy_inputs(problem: Problem) -> np.ndarray:
-    """Network inputs ``x̂`` of shape (S, F): standardised features, or one-hot states."""
+def policy_inputs(problem: Problem, config: TRPOConfig | None = None) -> np.ndarray:
+    """Network inputs ``x̂`` of shape (S, F): standardised features, or one-hot states.
+
+    With ``config`` and ``S ≤ config.onehot_max_states`` the one-hot states are appended to
+    the features.
+    """
+    S = problem.num_states
     if problem.features is None:
-        return np.eye(problem.num_states)
+        return np.eye(S)
     f = np.asarray(problem.features, dtype=float)
     std = f.std(0)
-    return (f - f.mean(0)) / np.where(std > 1e-12, std, 1.0)
+    out = (f - f.mean(0)) / np.where(std > 1e-12, std, 1.0)
+    if config is not None and S <= config.onehot_max_states:
+        out = np.concatenate([out, np.eye(S)], axis=1)
+    return out
 
 
 def action_scale(space: ActionSpace) -> tuple[float, float]:
@@ -195,15 +206,15 @@ def policy_means(problem: Problem, params, config: TRPOConfig) -> tuple[np.ndarr
     w·exp(ℓ)``.
     """
     params = np.asarray(params, dtype=float)
-    expected = num_parameters(policy_inputs(problem).shape[1], config.hidden_sizes)
+    x = policy_inputs(problem, config)
+    expected = num_parameters(x.shape[1], config.hidden_sizes)
     if params.shape != (expected,):
         raise ValueError(
             f"params must be a flat vector of shape ({expected},) for hidden sizes "
-            f"{config.hidden_sizes} and {policy_inputs(problem).shape[1]} inputs; got "
-            f"{params.shape}"
+            f"{config.hidden_sizes} and {x.shape[1]} inputs; got {params.shape}"
         )
     c, w = action_scale(problem.action_space)
-    f = mlp_forward(params, policy_inputs(problem), config.hidden_sizes, _numpy_activation(config))
+    f = mlp_forward(params, x, config.hidden_sizes, _numpy_activation(config))
     return c + w * f, float(w * np.exp(params[-1]))
 
 
@@ -358,6 +369,40 @@ def gae(deltas: np.ndarray, discount: float, lam: float) -> np.ndarray:
         acc = deltas[..., t] + discount * lam * acc
         adv[..., t] = acc
     return adv
+
+
+def vine_batch(problem, simulator, reward, value, mean_u, std_u, config, rng, *, gamma,
+               action_rows=None):  # fmt: skip
+    """TRPO's vine batch: ``(states, u, advantages)``, each (S·A,), ``A = config.vine_actions``.
+
+    Every state with ``A`` draws ``u ~ N(mean_u[s], std_u²)``; ``Â(s, u) = Q(s, a) −
+    mean_{u'} Q(s, a')`` with ``Q(s, a) = R(s) + γ E[V(s') | s, a]``, ``a = wrap(c + w·u)``,
+    the expectation from ``action_rows(states, actions) -> (M, S)`` (closed form) or
+    ``config.vine_samples`` simulator draws per action; with ``config.state_advantages``
+    each state's ``Â`` is divided by its sd (plus a tenth of the mean sd over states).
+    """
+    space, (c, w) = problem.action_space, action_scale(problem.action_space)
+    S, n = problem.num_states, config.vine_actions
+    states = np.repeat(np.arange(S), n)
+    u = mean_u[states] + std_u * rng.standard_normal(S * n)
+    actions = space.wrap(c + w * u)
+    if action_rows is not None:
+        expected = np.asarray(action_rows(states, actions)) @ value
+    else:
+        m = config.vine_samples
+        nxt = np.asarray(simulator(np.repeat(states, m), np.repeat(actions, m), rng))
+        if nxt.shape != (S * n * m,) or nxt.min() < 0 or nxt.max() >= S:
+            raise ValueError(
+                f"simulator must return next states of shape {(S * n * m,)} in [0, {S}); got "
+                f"shape {nxt.shape}, range [{nxt.min()}, {nxt.max()}]"
+            )
+        expected = value[nxt].reshape(S * n, m).mean(1)
+    q = (reward[states] + gamma * expected).reshape(S, n)
+    adv = q - q.mean(1, keepdims=True)
+    if config.state_advantages:
+        sd = adv.std(1, keepdims=True)
+        adv = adv / (sd + 0.1 * sd.mean() + 1e-12)
+    return states, u, adv.reshape(-1)
 
 
 def rollouts(problem, simulator, mean_u, std_u, config, rng):

@@ -102,9 +102,10 @@ def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def init_params(num_features: int, config: TRPOConfig, generator, log_std=None):
     """Fresh flat parameters (float64 tensor): Glorot-uniform weights, zero biases, the output
     layer scaled by 0.01 (near-constant initial mean, as in garage/sb3), ``ℓ = log_std``
-    (default ``config.init_log_std``, else 0); ``generator`` is a ``torch.Generator``."""
+    (default ``config.init_log_std``, else 0.5: see :class:`TRPOConfig`); ``generator`` is a
+    ``torch.Generator``."""
     if log_std is None:
-        log_std = 0.0 if config.init_log_std is None else config.init_log_std
+        log_std = 0.5 if config.init_log_std is None else config.init_log_std
     sizes = [int(num_features), *config.hidden_sizes, 1]
     parts = []
     for layer, (i, o) in enumerate(zip(sizes[:-1], sizes[1:])):

@@ -26,7 +26,12 @@ from collections.abc import Callable
 
 import numpy as np
 
-__all__ = ["PolicyTransition", "closed_form_policy_transition", "thesis_policy_transition"]
+__all__ = [
+    "PolicyTransition",
+    "ThesisDynamics",
+    "closed_form_policy_transition",
+    "thesis_policy_transition",
+]
 
 #: ``(means (S,) in action units, std) -> T_π (S, S)``.
 PolicyTransition = Callable[[np.ndarray, float], np.ndarray]
@@ -34,7 +39,65 @@ PolicyTransition = Callable[[np.ndarray, float], np.ndarray]
 _THESIS_MODULE = "birl.domains.objectworld_thesis"
 
 
-def thesis_policy_transition(config) -> PolicyTransition:
+class ThesisDynamics:
+    """Closed-form dynamics of a thesis Object-World for the Gaussian policy (numpy).
+
+    Calling it gives ``T_π`` of a Gaussian policy (:data:`PolicyTransition`);
+    :meth:`action_rows` gives the successor distribution of single actions, which the
+    ``sampling="vine"`` TRPO batch uses for its exact one-step ``Q``.
+    """
+
+    def __init__(self, config):
+        from birl.domains.objectworld_thesis import DIRECTIONS, sector_bounds, sector_probabilities
+
+        self._sectors = sector_probabilities
+        self.n, self.move_prob = int(config.n), float(config.move_prob)
+        self.move_rule = config.move_rule
+        n = self.n
+        states = np.arange(n * n)
+        x, y = states % n, states // n
+        # successor of each state along each of the 8 directions, clamped to the grid
+        self.successors = np.stack(
+            [np.clip(y + dy, 0, n - 1) * n + np.clip(x + dx, 0, n - 1) for dx, dy in DIRECTIONS],
+            axis=1,
+        )
+        self._flat = (states[:, None] * (n * n) + self.successors).reshape(-1)
+        self._lookup = np.full((3, 3), -1)  # (dx + 1, dy + 1) -> direction index
+        for j, (dx, dy) in enumerate(DIRECTIONS):
+            self._lookup[dx + 1, dy + 1] = j
+        bounds = sector_bounds(self.move_rule)
+        self._uniform = (bounds[:, 1] - bounds[:, 0]) / (2.0 * np.pi)
+
+    def __call__(self, means, std) -> np.ndarray:
+        S = self.n * self.n
+        means = np.asarray(means, dtype=float)
+        if means.shape != (S,):
+            raise ValueError(f"means must have shape ({S},); got {means.shape}")
+        p = self._sectors(means, float(std), move_prob=self.move_prob, move_rule=self.move_rule)
+        return np.bincount(self._flat, weights=p.reshape(-1), minlength=S * S).reshape(S, S)
+
+    def direction(self, actions) -> np.ndarray:
+        """Index ``j`` of the neighbour an angle moves to (the simulator's rule), shape (M,)."""
+        a = np.asarray(actions, dtype=float)
+        if self.move_rule == "compass":
+            return np.mod(np.rint(a / (np.pi / 4)), 8).astype(np.int64)
+        dx, dy = np.rint(np.cos(a)).astype(np.int64), np.rint(np.sin(a)).astype(np.int64)
+        return self._lookup[dx + 1, dy + 1]
+
+    def action_rows(self, states, actions) -> np.ndarray:
+        """``P(s' | s, a)`` of single actions, shape (M, S): ``move_prob`` along ``a``, the
+        rest spread over the sectors by their widths."""
+        states = np.asarray(states, dtype=np.int64)
+        M, S = states.shape[0], self.n * self.n
+        p = np.broadcast_to((1.0 - self.move_prob) * self._uniform, (M, 8)).copy()
+        p[np.arange(M), self.direction(actions)] += self.move_prob
+        rows = np.zeros((M, S))
+        np.add.at(rows, (np.repeat(np.arange(M), 8), self.successors[states].reshape(-1)),
+                  p.reshape(-1))  # fmt: skip
+        return rows
+
+
+def thesis_policy_transition(config) -> ThesisDynamics:
     """Closed-form ``T_π`` of a Gaussian policy on a thesis Object-World of ``config``.
 
     Parameters
@@ -44,7 +107,9 @@ def thesis_policy_transition(config) -> PolicyTransition:
 
     Returns
     -------
-    callable ``(means (S,), std) -> (S, S)``; rows sum to 1.
+    ThesisDynamics
+        A callable ``(means (S,), std) -> (S, S)`` (rows sum to 1), with
+        :meth:`~ThesisDynamics.action_rows`.
 
     Examples
     --------
@@ -56,28 +121,7 @@ def thesis_policy_transition(config) -> PolicyTransition:
     >>> t.argmax(1).tolist()  # cells (0,0)→(1,0), (1,0) stays, (0,1)→(1,1), (1,1) stays
     [1, 1, 3, 3]
     """
-    from birl.domains.objectworld_thesis import DIRECTIONS, sector_probabilities
-
-    n, move_prob, move_rule = int(config.n), float(config.move_prob), config.move_rule
-    states = np.arange(n * n)
-    x, y = states % n, states // n
-    # successor of each state along each of the 8 directions, clamped to the grid
-    succ = np.stack(
-        [np.clip(y + dy, 0, n - 1) * n + np.clip(x + dx, 0, n - 1) for dx, dy in DIRECTIONS],
-        axis=1,
-    )
-    flat = (states[:, None] * (n * n) + succ).reshape(-1)
-
-    def transition(means, std) -> np.ndarray:
-        means = np.asarray(means, dtype=float)
-        if means.shape != (n * n,):
-            raise ValueError(f"means must have shape ({n * n},); got {means.shape}")
-        p = sector_probabilities(means, float(std), move_prob=move_prob, move_rule=move_rule)
-        return np.bincount(flat, weights=p.reshape(-1), minlength=(n * n) ** 2).reshape(
-            n * n, n * n
-        )
-
-    return transition
+    return ThesisDynamics(config)
 
 
 def closed_form_policy_transition(simulator) -> PolicyTransition | None:

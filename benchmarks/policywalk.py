@@ -1,15 +1,24 @@
-"""PolicyWalk throughput: proposals per second with ExactSolver vs a naive NumPy reference.
+"""PolicyWalk throughput: what a user's ``MCMC.run`` gives, and the compiled step alone.
 
-For each problem the kernel step is compiled once (``lax.scan`` over a block of proposals),
-then timed on a fresh block: compile time is excluded. The naive reference is what public
-BIRL code does: at every proposal re-solve the MDP from scratch by value iteration in NumPy,
-then score the likelihood. Both run in this process, one chain each, and the ratio is
-printed.
+For each problem, one chain (``JAX_PLATFORMS=cpu``, one XLA thread):
 
-Targets (DESIGN / issue): ≥ 10,000 proposals/s at Levine n = 16 and ≥ 100× the naive
-reference; ≥ 2,000 proposals/s on the 625-state, K = 32 continuous problem.
+* **end to end**: ``MCMC(PolicyWalk(...), progress_bar=False).run`` of ``--proposals``
+  iterations, a first one (compilation included; the XLA compile seconds are printed) and
+  a second one on a new ``MCMC`` object with another key (it should compile nothing);
+* **compiled**: the kernel step alone, ``lax.scan`` over a block of proposals compiled
+  once, then timed on a fresh block;
+* **ValueWalk-style reference**: PolicyWalk as Ramachandran & Amir and the ValueWalk
+  paper's ``PolicyWalkRamachandran`` run it, written here in NumPy: the optimal policy is
+  cached; each proposal evaluates it for the proposed reward (a linear solve) and only
+  when some action beats it is the MDP re-solved, by value iteration warm-started from
+  that evaluation;
+* **naive reference**: value iteration from scratch at every proposal.
 
-Run: ``python benchmarks/policywalk.py [--proposals N]``.
+Ratios are against the references, all run in this process. Targets (issue 14): first-call
+compile ≤ 3 s at 256 states and none on the second call; compiled step ≥ 50,000
+proposals/s at Levine n = 16 (256 states) and ≥ 10,000/s on the 625-state, K = 32 problem.
+
+Run: ``python benchmarks/policywalk.py [--proposals N] [--reference-proposals N]``.
 """
 
 from __future__ import annotations
@@ -19,6 +28,9 @@ import os
 import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# One thread everywhere: one chain on one core, NumPy's references included.
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 # One intra-op thread: XLA's multi-threaded CPU kernels slow these small operations down.
 os.environ.setdefault(
     "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
@@ -27,10 +39,34 @@ os.environ.setdefault(
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from numpyro.infer import MCMC  # noqa: E402
 
 from birl.domains import objectworld  # noqa: E402
 from birl.inference import ExactSolver, PolicyWalk  # noqa: E402
 from birl.models import birl_model  # noqa: E402
+
+BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
+
+
+def end_to_end_rate(problem, demos, *, step, num, key=0, **model_kwargs):
+    """Proposals/s of ``MCMC.run`` (one chain, no warm-up) and the XLA compile seconds."""
+    compiled = []
+
+    def listen(event, duration, **kwargs):
+        if event == BACKEND_COMPILE:
+            compiled.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=step)
+        mcmc = MCMC(kernel, num_warmup=0, num_samples=num, progress_bar=False)
+        t0 = time.perf_counter()
+        mcmc.run(jax.random.key(key), problem, demos, **model_kwargs)
+        jax.block_until_ready(mcmc.get_samples())
+        dt = time.perf_counter() - t0
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    return num / dt, sum(compiled), len(compiled)
 
 
 def compiled_rate(problem, demos, *, step, num, key=0, **model_kwargs):
@@ -59,11 +95,12 @@ def naive_rate(problem, demos, *, step, num, r_max, alpha, seed=0, tol=1e-6):
     t = np.asarray(problem.transition, dtype=np.float64)
     g = problem.gamma
     s_idx, a = demos.pairs()
+    emission = None
     if problem.is_continuous:
         emission = np.asarray(demos.log_emission(problem), dtype=np.float64)
     rng = np.random.default_rng(seed)
     n = problem.num_states
-    reward = np.zeros(n)
+    reward = _lattice_start(rng, n, step, r_max)
 
     def log_post(r):
         v = np.zeros(n)
@@ -73,14 +110,7 @@ def naive_rate(problem, demos, *, step, num, r_max, alpha, seed=0, tol=1e-6):
             if np.max(np.abs(v_new - v)) < tol:
                 break
             v = v_new
-        logits = alpha * q[s_idx]
-        logits -= logits.max(1, keepdims=True)
-        logp = logits - np.log(np.exp(logits).sum(1, keepdims=True))
-        if problem.is_continuous:
-            m = logp + emission
-            mx = m.max(1, keepdims=True)
-            return float(np.sum(mx[:, 0] + np.log(np.exp(m - mx).sum(1))))
-        return float(np.sum(logp[np.arange(len(a)), a]))
+        return _log_likelihood_np(q, s_idx, a, alpha, emission)
 
     lp = log_post(reward)
     t0 = time.perf_counter()
@@ -96,10 +126,82 @@ def naive_rate(problem, demos, *, step, num, r_max, alpha, seed=0, tol=1e-6):
     return num / (time.perf_counter() - t0)
 
 
+def _lattice_start(rng, n, step, r_max):
+    """A uniform lattice point of the box, as PolicyWalk starts its chains."""
+    k = int(round(r_max / step))
+    return step * rng.integers(-k, k + 1, n).astype(float)
+
+
+def _log_likelihood_np(q, s_idx, a, alpha, emission):
+    logits = alpha * q[s_idx]
+    logits -= logits.max(1, keepdims=True)
+    logp = logits - np.log(np.exp(logits).sum(1, keepdims=True))
+    if emission is not None:
+        m = logp + emission
+        mx = m.max(1, keepdims=True)
+        return float(np.sum(mx[:, 0] + np.log(np.exp(m - mx).sum(1))))
+    return float(np.sum(logp[np.arange(len(a)), a]))
+
+
+def valuewalk_rate(problem, demos, *, step, num, r_max, alpha, seed=0, tol=1e-6):
+    """Proposals/s of PolicyWalk with a cached policy, as the ValueWalk paper runs it.
+
+    Each proposal evaluates the cached policy ``π`` for the proposed reward
+    (``V = (I − γ T_π)⁻¹ R̃`` by a linear solve, ``Q = R̃ + γ T V``); if some action beats
+    ``π`` the MDP is re-solved by value iteration warm-started from ``V``. Returns
+    ``(proposals/s, share of proposals that re-solved)``.
+    """
+    t = np.asarray(problem.transition, dtype=np.float64)
+    g, n = problem.gamma, problem.num_states
+    s_idx, a = demos.pairs()
+    emission = None
+    if problem.is_continuous:
+        emission = np.asarray(demos.log_emission(problem), dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    rows = np.arange(n)
+    eye = np.eye(n)
+    reward = _lattice_start(rng, n, step, r_max)
+
+    def evaluate(r, pol):
+        v = np.linalg.solve(eye - g * t[rows, pol], r)
+        return r[:, None] + g * (t @ v), v
+
+    def solve(r, v):
+        while True:  # value iteration, warm-started
+            q = r[:, None] + g * (t @ v)
+            v_new = q.max(1)
+            if np.max(np.abs(v_new - v)) < tol:
+                return q.argmax(1)
+            v = v_new
+
+    policy = solve(reward, np.zeros(n))
+    q, _ = evaluate(reward, policy)
+    lp = _log_likelihood_np(q, s_idx, a, alpha, emission)
+    resolved = 0
+    t0 = time.perf_counter()
+    for _ in range(num):
+        j = rng.integers(n)
+        new = reward.copy()
+        new[j] += step * rng.choice([-1, 1])
+        if abs(new[j]) > r_max + 1e-9:
+            continue
+        q_new, v = evaluate(new, policy)
+        new_policy = policy
+        if np.any(q_new.max(1) > q_new[rows, policy] + 1e-9):
+            resolved += 1
+            new_policy = solve(new, v)
+            q_new, _ = evaluate(new, new_policy)
+        lp_new = _log_likelihood_np(q_new, s_idx, a, alpha, emission)
+        if np.log(rng.uniform()) < lp_new - lp:
+            reward, lp, policy = new, lp_new, new_policy
+    return num / (time.perf_counter() - t0), resolved / num
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--proposals", type=int, default=20_000)
-    ap.add_argument("--naive-proposals", type=int, default=200)
+    ap.add_argument("--reference-proposals", type=int, default=400)
+    ap.add_argument("--naive-proposals", type=int, default=100)
     args = ap.parse_args()
     rows = []
     cases = []
@@ -113,16 +215,39 @@ def main():
     cases.append(("thesis 25×25 (S=625, K=32)", w.problem, demos, 0.05, 1.0))
     print(f"jax {jax.__version__}, devices {jax.devices()}, float {jnp.zeros(1).dtype}")
     for name, problem, demos, step, r_max in cases:
-        fast, stale, _ = compiled_rate(
-            problem, demos, step=step, num=args.proposals, r_max=r_max, alpha=5.0
+        kw = dict(r_max=r_max, alpha=5.0)
+        first, compile_s, n_first = end_to_end_rate(
+            problem, demos, step=step, num=args.proposals, key=0, **kw
         )
-        slow = naive_rate(
-            problem, demos, step=step, num=args.naive_proposals, r_max=r_max, alpha=5.0
+        second, compile_2, n_second = end_to_end_rate(
+            problem, demos, step=step, num=args.proposals, key=1, **kw
         )
-        rows.append((name, fast, slow, fast / slow, stale))
+        fast, stale, _ = compiled_rate(problem, demos, step=step, num=args.proposals, **kw)
+        vw, resolved = valuewalk_rate(problem, demos, step=step, num=args.reference_proposals, **kw)
+        slow = naive_rate(problem, demos, step=step, num=args.naive_proposals, **kw)
+        rows.append(
+            dict(
+                name=name,
+                first=first,
+                second=second,
+                compile_s=compile_s,
+                compiles_second=n_second,
+                compiled=fast,
+                valuewalk=vw,
+                naive=slow,
+                stale=stale,
+            )
+        )
         print(
-            f"{name:30s} PolicyWalk+ExactSolver {fast:10,.0f} prop/s | naive NumPy VI "
-            f"{slow:8,.1f} prop/s | ratio {fast / slow:8,.0f}x | stale {stale:.2f}",
+            f"{name}\n"
+            f"  MCMC.run, first  {first:10,.0f} prop/s  ({n_first} XLA compiles, "
+            f"{compile_s:.2f} s)   x{first / vw:,.1f} ValueWalk-style\n"
+            f"  MCMC.run, second {second:10,.0f} prop/s  ({n_second} XLA compiles, "
+            f"{compile_2:.2f} s)   x{second / vw:,.1f} ValueWalk-style\n"
+            f"  compiled step    {fast:10,.0f} prop/s  (stale {stale:.2f})"
+            f"   x{fast / vw:,.1f} ValueWalk-style, x{fast / slow:,.0f} naive\n"
+            f"  ValueWalk-style  {vw:10,.1f} prop/s  (re-solved {resolved:.2f})\n"
+            f"  naive NumPy VI   {slow:10,.1f} prop/s",
             flush=True,
         )
     return rows

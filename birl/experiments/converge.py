@@ -11,7 +11,8 @@ length (so the last check's draws are at least half of all draws). The result re
 criterion stopped the run and the diagnostics of every check.
 
 The chains are the compiled program of :func:`birl.experiments.checkpoint.run_policywalk`
-(one compilation per setting and block size), driven round by round.
+(one compilation per shape, options and block size: every round and every later run of
+the same shapes reuses it), driven round by round.
 """
 
 from __future__ import annotations

@@ -205,17 +205,37 @@ def _objectworld_sections(
     )
 
 
+_HIGHWAY_CAPTIONS = {
+    "reward": "the learned reward of the merge problem's 625 states as the 25×25 map (rows "
+    "5·bin(V_AB) + bin(D_AB), columns 5·bin(V_AC) + bin(D_AC)): posterior mean and standard "
+    "deviation, demonstrated states circled",
+    "abc": "the y-coordinates of A (real and driven by the learned policy), B and C over time",
+    "a_position": "A's y-coordinate over time, real against each method, and each method's error",
+}
+
+
+def _highway_caption(path: Path) -> str | None:
+    """What a figure of the highway pipeline shows, from its file name ``{kind}_{scenario}``."""
+    kind, _, scenario = path.stem.rpartition("_")
+    text = _HIGHWAY_CAPTIONS.get(kind)
+    return f"Scenario {scenario}: {text}." if text else None
+
+
 def _highway_sections(out_dir: Path, seed: int):
     try:
-        from birl.domains.highway import run_highway_demo
+        from birl.experiments.highway import run_highway_demo
     except ImportError:
         return [], {}
     # Two scenarios and short chains keep the whole demo within a few minutes.
     result = run_highway_demo(
         out_dir / "highway", seed=seed, max_scenarios=2, num_warmup=200, num_samples=1000
     )
+    from birl.reports import FigureBlock
+
     blocks = [result.get("summary", "Highway on-ramp merge on the shipped simulated I-80 file.")]
-    blocks += [Path(p) for p in result.get("figures", [])]
+    blocks += [
+        FigureBlock(Path(p), caption=_highway_caption(Path(p))) for p in result.get("figures", [])
+    ]
     blocks += list(result.get("tables", []))
     return [("Highway on-ramp merge (simulated I-80)", blocks)], {"highway": True}
 

@@ -15,6 +15,7 @@ executable. Without Playwright or a browser the tests skip and say which is miss
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -103,7 +104,7 @@ def open_report(browser, index: Path) -> dict:
             shown: i.getBoundingClientRect().width})),
         tables: Array.from(document.querySelectorAll("table")).map(t => ({
             rows: t.querySelectorAll("tbody tr").length,
-            headers: Array.from(t.querySelectorAll("th")).map(h => h.textContent.trim())})),
+            headers: Array.from(t.querySelectorAll("thead th")).map(h => h.textContent.trim())})),
         banner: (() => { const b = document.getElementById("convergence");
             return b ? {cls: b.className, text: b.textContent} : null; })(),
         links: Array.from(document.querySelectorAll("a[href]")).map(a => a.getAttribute("href")),
@@ -133,7 +134,7 @@ def check_report(found: dict, *, banner: bool, min_tables: int = 1, min_images: 
     tables = found["tables"]
     assert len(tables) >= min_tables, f"expected at least {min_tables} tables; got {len(tables)}"
     assert all(t["rows"] > 0 for t in tables), "a table without rows"
-    raw = [h for t in tables for h in t["headers"] if h in ("ile_p1", "rhat_max", "ess_bulk_min")]
+    raw = [h for t in tables for h in t["headers"] if re.fullmatch(r"[a-z0-9]+(_[a-z0-9]+)+", h)]
     assert raw == [], f"raw column names in the headers: {raw}"
     for href in found["links"]:
         if href.startswith("#"):

@@ -658,6 +658,9 @@ def test_template_ships_with_the_package():
     folder = files("birl.reports").joinpath("templates")
     assert folder.joinpath("report.html.j2").is_file() and folder.joinpath("report.css").is_file()
     assert column_label("hdi_5%") == "HDI 5%" and column_label("ile_p2 mean") == "ILE (p = 2) mean"
+    assert column_label("rmse_y_ft") == "RMSE y (ft)" and column_label("pair_id") == "pair"
+    assert column_label("mean_rmse_speed_mps") == "mean RMSE speed (m/s)"
+    assert column_label("CamelCase_x") == "CamelCase_x" and column_label(3) == 3
 
 
 def test_reports_cite_no_file_the_package_does_not_ship():

@@ -62,6 +62,7 @@ COLUMN_LABELS = {
     "ess_bulk": "bulk ESS",
     "ess_tail": "tail ESS",
     "wall_time": "wall time (s)",
+    "wall_s": "wall time (s)",
     "cpu_time": "CPU time (s)",
     "wilcoxon p": "Wilcoxon p",
 }
@@ -160,10 +161,13 @@ def _as_sections(sections) -> list[Section]:
 
 
 def column_label(name) -> str:
-    """The header shown for a raw column name (:data:`COLUMN_LABELS`); others unchanged.
+    """The header shown for a raw column name: :data:`COLUMN_LABELS`, else a ``snake_case``
+    name spelled out with its unit (``rmse_gap_m`` → ``RMSE gap (m)``); others unchanged.
 
     >>> column_label("ile_p1"), column_label("rhat_max (worst)"), column_label("method")
     ('ILE (p = 1)', 'worst R-hat (worst)', 'method')
+    >>> column_label("mean_rmse_speed_mps"), column_label("scenario_id")
+    ('mean RMSE speed (m/s)', 'scenario')
     """
     if not isinstance(name, str):
         return name
@@ -175,7 +179,26 @@ def column_label(name) -> str:
     head, sep, rest = name.partition(" ")
     if sep and head in COLUMN_LABELS:
         return f"{COLUMN_LABELS[head]} {rest}"
+    if re.fullmatch(r"[a-z][a-z0-9]*(_[a-z0-9]+)+", name):
+        return _humanise(name)
     return name
+
+
+_WORDS = {"rmse": "RMSE", "idm": "IDM", "bc": "BC", "ess": "ESS", "rhat": "R-hat",
+          "ile": "ILE", "evd": "EVD", "cpu": "CPU", "wilcoxon": "Wilcoxon", "mh": "MH"}  # fmt: skip
+_UNITS = {"ft": "ft", "m": "m", "mps": "m/s", "s": "s", "ms": "ms", "kmh": "km/h", "mph": "mph"}
+
+
+def _humanise(name: str) -> str:
+    """``snake_case_unit`` → ``"snake case (unit)"`` (``rmse_gap_m`` → ``"RMSE gap (m)"``);
+    a trailing ``id`` is dropped (``scenario_id`` → ``"scenario"``)."""
+    words = name.split("_")
+    unit = ""
+    if len(words) > 1 and words[-1] in _UNITS:
+        unit = f" ({_UNITS[words.pop()]})"
+    elif len(words) > 1 and words[-1] == "id":
+        words.pop()
+    return " ".join(_WORDS.get(w, w) for w in words) + unit
 
 
 def _relabel(index: pd.Index) -> pd.Index:

@@ -1,23 +1,21 @@
-"""TRPO solver: cold vs warm solve times, re-solve rate and PolicyWalk throughput.
+"""TRPO solver and the TRPO chain: likelihood noise, cold solves, delayed acceptance.
 
-For each problem (thesis Object-World settings 2 and 5, and a 25×25 = 625-state variant, all
-with K = 16 candidates and the exact lifted tensor):
+On thesis Object-World settings (K = 16, exact lifted tensor, α = 5, uniform prior on [−1, 1]):
 
-* **cold** — a solve from fresh parameters for the true reward, as the kernel's host callback
-  runs it: behaviour cloning onto the lifted optimum, ``cold_iterations`` TRPO iterations,
-  then the Monte Carlo ``T_π``, ``(I − γT_π)⁻¹`` and the random-walk candidates' rows;
-* **warm** — the same after a one-step reward change ``R + δ e_j`` (δ = 0.05), warm-started
-  from the cold policy as the kernel does it (the improvement step towards the candidates
-  that lead under the new reward, at most ``warm_iterations`` TRPO iterations — fewer once
-  an iteration gains less than ``warm_tol`` — then the same cache).
-  The target is warm ≤ 10% of cold. The TRPO part alone is shown too (``trpo``);
-* **PolicyWalk** — a jitted chain (``lax.scan`` over a block of proposals, compile and a first
-  block excluded) with δ = 0.05, α = 5, a uniform prior on [−1, 1]: re-solves per 1,000
-  proposals and proposals per second (and, for scale, the rate of the same chain with the
-  staleness check switched off: the kernel's own cost per proposal).
+* **noise** — the demonstrations' log-likelihood at the true reward, scored with the ``Q`` of
+  10 TRPO solves. *Before*: the former chain's solver (lifted start, single-path batch, Monte
+  Carlo ``T_π``), each solve with fresh random numbers, as each re-solve of that chain drew
+  them (``resolve="warm"``). *After*: ``Q_TRPO(R)`` (``resolve="scratch"``) of one chain,
+  solved 10 times from scratch without the memo — bit-equal, so sd 0 — and, for scale, of
+  10 chains' seeds (each chain has its own target; their spread is the solver's randomness).
+* **cold** — a cold solve for the true reward from the random and the lifted start: seconds
+  and the relative L1 gap of ``V`` (closed-form ``T_π``) to the lifted optimum.
+* **delayed acceptance** — a chain of :class:`~birl.inference.DelayedAcceptance` (δ = 0.1,
+  random-init TRPO): the share of proposals that reach stage 2, TRPO solves per 1,000
+  proposals, acceptance and proposals per second.
 
-Every number is wall-clock on this machine's CPU (torch and XLA on one thread each).
-Run: ``python benchmarks/trpo.py [--proposals N] [--large-proposals N]``.
+Wall-clock on this machine's CPU (torch and XLA on one thread each).
+Run: ``python benchmarks/trpo.py [--settings 1,2] [--proposals N] [--solves N]``.
 """
 
 from __future__ import annotations
@@ -25,7 +23,6 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from dataclasses import replace
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault(
@@ -37,107 +34,116 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from birl.domains import objectworld  # noqa: E402
-from birl.inference import PolicyWalk  # noqa: E402
+from birl.inference.delayed_acceptance import delayed_acceptance  # noqa: E402
 from birl.inference.trpo import TRPOConfig, TRPOSolver  # noqa: E402
-from birl.inference.trpo_kernel import (  # noqa: E402
-    assemble_state,
-    improvement_targets,
-    num_parameters,
-    policy_inputs,
-    rank_one_update,
-)
-from birl.models import birl_model  # noqa: E402
+from birl.inference.trpo_kernel import num_parameters, policy_inputs, policy_means  # noqa: E402
+from birl.inference.trpo_transition import thesis_policy_transition  # noqa: E402
+from birl.models import birl_model, log_likelihood, policy_iteration  # noqa: E402
+
+#: The solver as the former chain ran it: lifted start, single-path rollouts, Monte Carlo T_π.
+LEGACY = TRPOConfig(
+    resolve="warm", sampling="paths", init_policy="lifted", explore_fraction=0.0,
+    onehot_max_states=0, staleness_baseline=True,
+)  # fmt: skip
 
 
-def solve_times(world, solver, *, delta=0.05, seed=0, repeats=3):
-    """``(cold, warm, cold_trpo, warm_trpo)`` seconds of host solves (see the docstring).
-
-    After one untimed warm-up solve; cold is the best of two, warm the median of ``repeats``.
-    """
-    problem, reward = world.problem, world.true_reward
-    n_params = num_parameters(policy_inputs(problem).shape[1], solver.config.hidden_sizes)
-    solver.solve(problem, reward, seed=seed, iterations=1)  # torch / L-BFGS warm-up
-
-    def timed(*args):
-        t0 = time.perf_counter()
-        out = solver.resolve_on_host(problem, *args)
-        return time.perf_counter() - t0, out
-
-    colds = [timed(False, np.zeros(n_params), reward, seed + i) for i in range(2)]
-    t_cold, cold = min(colds, key=lambda c: c[0])
-    j = problem.num_states // 2
-    moved = reward.copy()
-    moved[j] += delta
-    # the kernel's improvement targets for the moved reward, from the cold policy's cache
-    dtype = problem.transition.dtype
-    state = assemble_state(problem, jnp.asarray(reward, dtype), cold[:-1],
-                           baseline=solver.config.staleness_baseline)  # fmt: skip
-    state = rank_one_update(problem, state, j, jnp.asarray(delta, dtype))
-    targets = np.asarray(improvement_targets(problem, state, jnp.asarray(moved, dtype),
-                                             solver.config))  # fmt: skip
-    t_warm = float(
-        np.median([timed(True, cold[0], moved, seed + 10 + i, targets)[0] for i in range(repeats)])
-    )
-    cold_trpo = solver.solve(problem, reward, seed=seed)
-    warm_trpo = solver.solve(problem, moved, seed=seed + 1, params=cold_trpo.params)
-    return t_cold, t_warm, cold_trpo.seconds, warm_trpo.seconds
+def _q(problem, reward, t_pi):
+    v = np.linalg.solve(np.eye(problem.num_states) - problem.gamma * t_pi, reward)
+    return reward[:, None] + problem.gamma * np.asarray(problem.transition, float) @ v
 
 
-def chain_rate(world, solver, *, num, key=0):
-    """``(re-solves per 1,000 proposals, proposals/s, acceptance)`` of a jitted chain."""
-    demos = world.demonstrations(jax.random.key(1))
-    kernel = PolicyWalk(birl_model, solver=solver, step_size=0.05)
-    args, kwargs = (world.problem, demos), dict(prior="uniform", r_max=1.0, alpha=5.0)
-    state = kernel.init(jax.random.key(key), 0, None, args, kwargs)
+def likelihood_noise(world, demos, *, solves):
+    """``(sd before, sd after one chain, sd across chains)`` of the log-likelihood at R_true."""
+    problem, r = world.problem, world.true_reward
+
+    def ll(q):
+        return float(log_likelihood(problem, demos, jnp.asarray(q, jnp.float32), alpha=5.0))
+
+    legacy = TRPOSolver(world.simulator, config=LEGACY, policy_transition=None)
+    n_params = num_parameters(policy_inputs(problem, LEGACY).shape[1], LEGACY.hidden_sizes)
+    before = [
+        ll(_q(problem, r, np.asarray(legacy.resolve_on_host(problem, False, np.zeros(n_params),
+                                                             r, seed)[1], float)))
+        for seed in range(solves)
+    ]  # fmt: skip
+    solver = TRPOSolver(world.simulator, config=TRPOConfig(init_policy="random", memo_size=0))
+    after = [ll(solver.q_function(problem, r, seed=7)) for _ in range(solves)]
+    chains = [ll(solver.q_function(problem, r, seed=seed)) for seed in range(solves)]
+    return float(np.std(before)), float(np.std(after)), float(np.std(chains))
+
+
+def cold_solves(world):
+    """``{start: (seconds, relative L1 gap of V)}`` for the random and the lifted start."""
+    problem, r = world.problem, world.true_reward
+    v_star = np.asarray(policy_iteration(problem, r)[1], float)
+    out = {}
+    for start in ("random", "lifted"):
+        cfg = TRPOConfig(init_policy=start)
+        res = TRPOSolver(world.simulator, config=cfg).solve(problem, r, seed=1)
+        means, std = policy_means(problem, res.params, cfg)
+        t_pi = thesis_policy_transition(world.config)(means, std)
+        v = np.linalg.solve(np.eye(problem.num_states) - problem.gamma * t_pi, r)
+        out[start] = (res.seconds, float(np.abs(v - v_star).sum() / np.abs(v_star).sum()))
+    return out
+
+
+def da_chain(world, demos, *, proposals, block=50, key=0):
+    """``(stage-2 share, TRPO solves per 1,000 proposals, acceptance, proposals/s)``."""
+    from numpyro.infer.util import log_density
+
+    problem = world.problem
+    kw = dict(prior="uniform", r_max=1.0, alpha=5.0)
+
+    def lp(reward, q):
+        return log_density(birl_model, (problem, demos), {**kw, "q_values": q},
+                           {"reward": reward})[0]  # fmt: skip
+
+    solver = TRPOSolver(world.simulator, config=TRPOConfig(init_policy="random"))
+    init, step = delayed_acceptance(problem=problem, trpo_solver=solver, log_density_fn=lp,
+                                    step_size=0.1, lower=-1.0, upper=1.0)  # fmt: skip
+    k_init, k_lat, k_run = jax.random.split(jax.random.key(key), 3)
+    state = init(k_init, jax.random.randint(k_lat, (problem.num_states,), -10, 11))
 
     @jax.jit
-    def block(state):
-        def body(st, _):
-            st = kernel.sample(st, args, kwargs)
-            return st, (st.solver_called, st.is_accepted)
+    def run(st, k):
+        def body(s, kk):
+            s, info = step(kk, s)
+            return s, (info.passed_first, info.is_accepted, info.trpo_solved)
 
-        return jax.lax.scan(body, state, None, length=num)
+        return jax.lax.scan(body, st, jax.random.split(k, block))
 
-    state, _ = jax.block_until_ready(block(state))  # compile + a first block
-    t0 = time.perf_counter()
-    state, (called, accepted) = jax.block_until_ready(block(state))
+    stats, t0 = [], time.perf_counter()
+    for b in range(max(1, proposals // block)):
+        state, out = jax.block_until_ready(run(state, jax.random.fold_in(k_run, b)))
+        stats.append(np.asarray(out))
     dt = time.perf_counter() - t0
-    return 1000.0 * float(np.mean(called)), num / dt, float(np.mean(accepted))
+    passed, accepted, solved = np.concatenate(stats, axis=1)
+    n = passed.size
+    return float(passed.mean()), 1000.0 * solved.sum() / n, float(accepted.mean()), n / dt
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--proposals", type=int, default=1000, help="per block, settings 2 and 5")
-    ap.add_argument("--large-proposals", type=int, default=200, help="per block, 625 states")
+    ap.add_argument("--settings", default="1,2")
+    ap.add_argument("--proposals", type=int, default=400, help="delayed-acceptance proposals")
+    ap.add_argument("--solves", type=int, default=10, help="solves of the noise measurement")
     args = ap.parse_args()
-    cases = [
-        ("setting 2 (5×5, S=25)", objectworld.thesis(setting=2, seed=0), args.proposals),
-        ("setting 5 (10×10, S=100)", objectworld.thesis(setting=5, seed=0), args.proposals),
-        (
-            "25×25 (S=625)",
-            objectworld.thesis(n=25, num_colour1=8, num_colour2=8, num_trajectories=50, seed=0),
-            args.large_proposals,
-        ),
-    ]
-    config = TRPOConfig()
-    print(f"jax {jax.__version__}; TRPO: {config.cold_iterations} cold / "
-          f"{config.warm_iterations} warm iterations, batch {config.batch_size}")  # fmt: skip
-    rows = []
-    for name, world, num in cases:
-        solver = TRPOSolver(world.simulator, config=config)
-        cold, warm, cold_trpo, warm_trpo = solve_times(world, solver)
-        per_1000, rate, acc = chain_rate(world, solver, num=num)
-        never = TRPOSolver(world.simulator, config=replace(config, staleness_tol=1e9))
-        _, bare, _ = chain_rate(world, never, num=num)
-        rows.append((name, cold, warm, per_1000, rate, bare))
-        print(
-            f"{name:26s} cold {cold:6.2f} s | warm {warm:5.2f} s ({100 * warm / cold:4.1f}% of "
-            f"cold; trpo alone {warm_trpo:5.2f} / {cold_trpo:5.2f} s) | re-solves/1000 "
-            f"proposals {per_1000:6.1f} | {rate:7.1f} proposals/s (accept {acc:.2f}; "
-            f"{bare:7.0f}/s without re-solves)",
-            flush=True,
-        )
-    return rows
+    print(f"jax {jax.__version__}")
+    for setting in [int(s) for s in args.settings.split(",")]:
+        world = objectworld.thesis(setting=setting, seed=0)
+        demos = world.demonstrations(jax.random.key(1))
+        before, after, chains = likelihood_noise(world, demos, solves=args.solves)
+        print(f"setting {setting}: log-likelihood sd at R_true over {args.solves} solves — "
+              f"before {before:.3f} nats, after {after:.3f} (one chain), {chains:.3f} across "
+              f"chains' seeds", flush=True)  # fmt: skip
+        cold = cold_solves(world)
+        print("  cold solves: " + ", ".join(
+            f"{k} start {s:.2f} s, V gap {100 * g:.2f}%" for k, (s, g) in cold.items()
+        ), flush=True)  # fmt: skip
+        share, per_1000, acc, rate = da_chain(world, demos, proposals=args.proposals)
+        print(f"  delayed acceptance: stage-2 share {share:.3f}, TRPO solves per 1,000 "
+              f"proposals {per_1000:.0f}, acceptance {acc:.3f}, {rate:.1f} proposals/s",
+              flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -29,16 +29,19 @@ def _exact_value(world, params, config, reward):
 @pytest.mark.parametrize("setting", [1, 2, 3])
 def test_cold_random_init_solve_reaches_the_lifted_optimum(setting):
     """Within 5% (relative L1 of ``V``) of the exact lifted optimum (K = 16), on two
-    placements per setting; measured 0.1–2.9% over placements 0–5 (about 1 s a solve)."""
+    placements × two solver seeds per setting; measured 0.04–2.9% over placements 0–5 and
+    0.1–1% over seeds 0–9 of placement 0 (about 1 s a solve)."""
     for placement in (0, 1):
         world = objectworld.thesis(setting=setting, seed=placement)
+        solver = TRPOSolver(world.simulator, config=RANDOM)
         r = world.true_reward
         v_star = np.asarray(policy_iteration(world.problem, r)[1], float)
-        res = TRPOSolver(world.simulator, config=RANDOM).solve(world.problem, r, seed=setting)
-        assert res.num_accepted >= 0.8 * RANDOM.cold_iterations  # it trains: steps accepted
-        v = _exact_value(world, res.params, RANDOM, r)
-        gap = np.abs(v - v_star).sum() / np.abs(v_star).sum()
-        assert gap <= 0.05, (setting, placement, gap)
+        for seed in (setting, setting + 10):
+            res = solver.solve(world.problem, r, seed=seed)
+            assert res.num_accepted >= 0.8 * RANDOM.cold_iterations  # it trains
+            v = _exact_value(world, res.params, RANDOM, r)
+            gap = np.abs(v - v_star).sum() / np.abs(v_star).sum()
+            assert gap <= 0.05, (setting, placement, seed, gap)
 
 
 @pytest.mark.slow

@@ -4,16 +4,17 @@ The Gaussian MLP policy ``u ~ N(f_θ(x̂_s), exp(ℓ)²)``, ``a = wrap(c + w·u)
 parameters, the Monte Carlo dynamics and the kernel-side arithmetic (rank-1 updates, the
 staleness check) live in :mod:`birl.inference.trpo_kernel` (numpy/JAX, no torch), the
 settings in :mod:`birl.inference.trpo_config`, the closed-form ``T_π`` in
-:mod:`birl.inference.trpo_transition` and the TRPO iteration itself (natural gradient, trust
-region, line search) in :mod:`birl.inference.trpo_optim`; this module holds the solve and the
-solver object. The simulator always receives the real action — taken modulo ``2π`` for an
-angle, clipped for an acceleration — never a candidate index.
+:mod:`birl.inference.trpo_transition`, the TRPO iteration itself (natural gradient, trust
+region, line search) in :mod:`birl.inference.trpo_optim` and one solve (:func:`trpo_solve`)
+in :mod:`birl.inference.trpo_solve`; this module holds the solver object. The simulator
+always receives the real action — taken modulo ``2π`` for an angle, clipped for an
+acceleration — never a candidate index.
 
 **Cold start.** ``init_policy="lifted"`` (default) first fits the mean (L-BFGS) to the means
 of the lifted MDP's optimal candidates for the reward (policy iteration on
 ``problem.transition``) and sets the std to the candidates' ``σ``; TRPO then refines it
 (continuous means between the candidates, a smaller std). ``init_policy="random"`` starts
-from fresh parameters (a near-constant mean, std 1 in ``u``) and TRPO alone learns the
+from fresh parameters (a near-constant mean, std 1.65 in ``u``) and TRPO alone learns the
 policy: on thesis settings 1–3 a cold solve with the default settings ends within 5% (relative
 L1 of ``V``) of the lifted optimum (``tests/test_trpo_learning.py``). Both starts are
 functions of the reward alone.
@@ -38,12 +39,10 @@ its linear solves).
 
 from __future__ import annotations
 
-import functools
-import math
-import time
+import copy
+import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -62,23 +61,18 @@ from birl.inference.trpo_kernel import (
 )
 from birl.inference.trpo_optim import (
     TRPODivergenceError,
-    _activation,
-    _Critic,
-    _diverged,
-    _improve,
     _single_thread,
     _solve,
     conjugate_gradient,
     fisher_vector_product,
-    fit_means,
     gaussian_fisher_product,
     gaussian_kl,
     init_params,
-    lifted_optimal_means,
     mlp_jacobian,
     torch,
     trpo_step,
 )
+from birl.inference.trpo_solve import IterationRecord, TRPOResult, trpo_solve
 from birl.inference.trpo_transition import closed_form_policy_transition
 from birl.models.problem import Problem
 
@@ -105,208 +99,44 @@ __all__ = [
     "trpo_step",
 ]
 
-_LOG_2PI = math.log(2.0 * math.pi)
+# ---------------------------------------------------------------------------- host problems
+_ARRAY_FIELDS = ("transition", "means", "neighbours", "local_transition")
+_HOST_PROBLEMS: OrderedDict = OrderedDict()
 
 
-class IterationRecord(NamedTuple):
-    """Diagnostics of one TRPO iteration."""
-
-    iteration: int
-    accepted: bool
-    """Whether the line search accepted a step."""
-    kl: float
-    """Mean KL(π_old ‖ π_new) over the batch's states of the accepted step (0 if none)."""
-    improvement: float
-    """Surrogate gain ``L(θ_new) − L(θ_old)`` of the accepted step."""
-    expected_improvement: float
-    """``g·(step)``: the gain the linear model predicted for the tried step."""
-    backtracks: int
-    """Line-search shrinks before acceptance (``max_backtracks`` if rejected)."""
-    action_std: float
-    """``w·exp(ℓ)`` after the iteration, in action units."""
-    mean_value: float
-    """Mean over states of the ``V^π`` (or critic) used for the advantages."""
-    params_before: np.ndarray | None = None
-    """(P,) — with ``record=True``."""
-    params_after: np.ndarray | None = None
-    """(P,) — with ``record=True``."""
-    state_weights: np.ndarray | None = None
-    """(S,) — the batch's state frequencies, which weight KL̄, with ``record=True``."""
+def _problem_arrays(problem: Problem) -> tuple:
+    """The problem's arrays, which travel to a host callback as operands: inside a compiled
+    chain they may be tracers (the problem an argument of the program)."""
+    return tuple(getattr(problem, name) for name in _ARRAY_FIELDS)
 
 
-@dataclass(frozen=True)
-class TRPOResult:
-    """Outcome of :func:`trpo_solve`."""
-
-    params: np.ndarray
-    """(P,) float64 — the final flat parameters."""
-    history: tuple[IterationRecord, ...]
-    """One record per iteration."""
-    seconds: float
-    """Wall-clock time of the solve."""
-
-    @property
-    def num_accepted(self) -> int:
-        return sum(r.accepted for r in self.history)
+def _fingerprint(problem: Problem) -> bytes:
+    """A digest of everything a solve reads from the problem (the memo's key): transition
+    tensor, means, features, discount, ``σ`` and action space."""
+    h = hashlib.blake2b(digest_size=16)
+    for name in ("transition", "means", "features"):
+        value = getattr(problem, name)
+        a = np.ascontiguousarray(np.asarray(0.0 if value is None else value))
+        h.update(a.dtype.str.encode() + str(a.shape).encode() + a.tobytes())
+    h.update(repr((float(problem.gamma), problem.sigma, problem.action_space)).encode())
+    return h.digest()
 
 
-def _seeds(config: TRPOConfig, seed: int, stream: int):
-    ss = np.random.SeedSequence([int(config.seed), int(seed) & 0xFFFFFFFF, stream])
-    return np.random.default_rng(ss), int(ss.generate_state(1, np.uint64)[0] >> 1)
-
-
-def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed: int,
-               params=None, iterations=None, record=False, targets=None,
-               policy_transition=None) -> TRPOResult:  # fmt: skip
-    """Optimise the Gaussian policy for ``reward`` by TRPO on rollouts of ``simulator``.
-
-    Parameters
-    ----------
-    problem : Problem (continuous)
-        Gives the features, action space and discount (``config.discount`` overrides it).
-    simulator : callable ``(states, actions, rng) -> next_states``
-    reward : array (S,)
-    config : TRPOConfig
-    seed : int
-        Seeds the numpy generator of the rollouts and the torch generator of the
-        initialisation (mixed with ``config.seed``).
-    params : array (P,), optional
-        Warm start; fresh parameters (``config.cold_iterations``) when omitted.
-    iterations : int, optional
-        Default ``config.warm_iterations`` with ``params``, else ``config.cold_iterations``.
-    record : bool
-        Keep each iteration's parameters and state weights in the history.
-    targets : array (S,), optional
-        With ``params``: a policy-improvement step first — the mean is moved, by at most
-        ``config.improve_fit_iterations`` minimum-norm Gauss–Newton steps from ``params``, to
-        ``targets`` where they are finite and held at its current value elsewhere (NaN
-        entries), then the TRPO iterations run (see :func:`_improve` and
-        :func:`birl.inference.trpo_kernel.improvement_targets`). A warm solve stops early
-        once an iteration gains less than ``config.warm_tol`` in mean ``V^π``.
-    policy_transition : callable ``(means (S,), std) -> T_π (S, S)``, optional
-        The Gaussian policy's transition in closed form (action units, e.g.
-        :func:`birl.inference.trpo_transition.thesis_policy_transition`): the advantages'
-        ``V^π`` is then exact; else ``T_π`` is estimated by ``config.policy_samples``
-        simulator draws per state.
-
-    The solve is a deterministic function of ``(problem, reward, config, seed, params,
-    targets)``: every random number comes from generators seeded with ``config.seed`` and
-    ``seed``, whatever the reward.
-
-    References
-    ----------
-    Schulman, Levine, Abbeel, Jordan, Moritz (2015), Trust Region Policy Optimization, ICML.
-    Schulman, Moritz, Levine, Jordan, Abbeel (2016), High-Dimensional Continuous Control
-    Using Generalized Advantage Estimation, ICLR.
-    """
-    if not isinstance(problem, Problem) or not problem.is_continuous:
-        raise ValueError(f"TRPO needs a continuous-action Problem; got {problem!r}")
-    start = time.perf_counter()
-    r = np.asarray(reward, dtype=float)
-    S = problem.num_states
-    if r.shape != (S,) or not np.all(np.isfinite(r)):
-        bad = int(np.sum(~np.isfinite(r)))
-        raise ValueError(
-            f"reward must be a finite array of shape ({S},); got shape {r.shape} with {bad} "
-            "NaN or infinite entries"
-        )
-    gamma = problem.gamma if config.discount is None else config.discount
-    x = torch.as_tensor(tk.policy_inputs(problem, config), dtype=torch.float64)
-    rng, torch_seed = _seeds(config, seed, 0)
-    gen = torch.Generator().manual_seed(torch_seed)
-    (c, w), space = tk.action_scale(problem.action_space), problem.action_space
-    if params is None:
-        n_iter = config.cold_iterations if iterations is None else int(iterations)
-        log_std = config.init_log_std
-        if log_std is None and config.init_policy == "lifted":
-            log_std = math.log(problem.sigma / w)
-        theta = init_params(x.shape[1], config, gen, log_std)
-        log_std0 = float(theta[-1])
-        explore = config.explore_fraction * n_iter
-        if config.init_policy == "lifted":
-            theta = fit_means(theta, x, problem, lifted_optimal_means(problem, r), config)
-    else:
-        p = np.asarray(params, dtype=float)
-        n_params = tk.num_parameters(x.shape[1], config.hidden_sizes)
-        if p.shape != (n_params,):
-            raise ValueError(f"params must have shape ({n_params},); got {p.shape}")
-        if not np.all(np.isfinite(p)):
-            raise _diverged("the warm-start parameters are not finite", 0)
-        theta = torch.as_tensor(p, dtype=torch.float64).clone()
-        n_iter = config.warm_iterations if iterations is None else int(iterations)
-        explore = 0.0
-        if targets is not None:
-            theta = _improve(theta, x, problem, np.asarray(targets, dtype=float), config)
-    act, n_mc = _activation(config), config.policy_samples
-    critic = _Critic(x, config, gen) if config.advantage == "critic" else None
-    # a warm re-solve replays one stream for every iteration's T_π (common random numbers)
-    # and stops once an iteration gains less than warm_tol in mean V^π
-    early = params is not None and critic is None and config.warm_tol is not None
-    crn = np.random.SeedSequence([int(config.seed), int(seed) & 0xFFFFFFFF, 2])
-    history, last = [], None
-
-    def policy_value(mean_u, std_u, gen, it):  # exact V^π of the (Monte Carlo) T_π
-        if policy_transition is not None:
-            t_pi = policy_transition(c + w * mean_u, w * std_u)
-        else:
-            t_pi = tk.estimate_rows(simulator, space, c + w * mean_u, w * std_u, n_mc, gen)
-        v = _solve(np.eye(S) - gamma * t_pi, r)
-        if not np.all(np.isfinite(v)):
-            raise _diverged("the policy's value V^π is not finite", it)
-        return v
-
-    with _single_thread():
-        for it in range(n_iter):
-            with torch.no_grad():
-                mean_u = tk.mlp_forward(theta, x, config.hidden_sizes, act).numpy()
-            std_u = float(torch.exp(theta[-1]))
-            if early:  # V^π before the rollouts: the stop needs no batch
-                v = policy_value(mean_u, std_u, np.random.default_rng(crn), it)
-                if last is not None and v.mean() - last[1] < config.warm_tol:
-                    theta = theta if v.mean() >= last[1] else last[0]
-                    break
-                last = (theta, float(v.mean()))
-            if config.sampling == "vine" and critic is None:
-                if not early:
-                    v = policy_value(mean_u, std_u, rng, it)
-                states, u, adv = tk.vine_batch(
-                    problem, simulator, r, v, mean_u, std_u, config, rng, gamma=gamma,
-                    action_rows=getattr(policy_transition, "action_rows", None),
-                )  # fmt: skip
-            else:
-                states, u, nxt = tk.rollouts(problem, simulator, mean_u, std_u, config, rng)
-                if critic is not None:
-                    if it == 0:  # pre-fit to the first batch's truncated Monte Carlo returns
-                        critic.fit(states, tk.gae(r[states], gamma, 1.0))
-                    v = critic.values()
-                    if not np.all(np.isfinite(v)):
-                        raise _diverged("the critic's value is not finite", it)
-                elif not early:
-                    v = policy_value(mean_u, std_u, rng, it)
-                adv = tk.gae(r[states] + gamma * v[nxt] - v[states], gamma, config.gae_lambda)
-                if critic is not None:
-                    critic.fit(states, adv + v[states])
-            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-            before, flat = theta, states.reshape(-1)
-            theta, *step = trpo_step(
-                theta, x, flat, torch.as_tensor(u.reshape(-1)), torch.as_tensor(adv.reshape(-1)),
-                config, iteration=it,
-            )  # fmt: skip
-            if explore and it + 1 < explore:  # the cold solve's std floor (TRPOConfig)
-                floor = log_std0 + math.log(1.0 - (it + 1) / explore)
-                if float(theta[-1]) < floor:
-                    theta = theta.clone()
-                    theta[-1] = floor
-            extra = {}
-            if record:
-                extra = dict(
-                    params_before=before.numpy().copy(),
-                    params_after=theta.numpy().copy(),
-                    state_weights=np.bincount(flat, minlength=S) / flat.size,
-                )
-            std_a = float(w * torch.exp(theta[-1]))
-            history.append(IterationRecord(it, *step, std_a, float(v.mean()), **extra))
-    return TRPOResult(theta.numpy().copy(), tuple(history), time.perf_counter() - start)
+def _host_problem(template: Problem, arrays) -> Problem:
+    """``template`` with its arrays replaced by the callback's numpy operands (cached)."""
+    arrays = [np.asarray(a) for a in arrays]
+    p = copy.copy(template)
+    for name, a in zip(_ARRAY_FIELDS, arrays):
+        object.__setattr__(p, name, a)
+    key = _fingerprint(p)
+    cached = _HOST_PROBLEMS.get(key)
+    if cached is not None:
+        _HOST_PROBLEMS.move_to_end(key)
+        return cached
+    _HOST_PROBLEMS[key] = p
+    while len(_HOST_PROBLEMS) > 8:
+        _HOST_PROBLEMS.popitem(last=False)
+    return p
 
 
 # ---------------------------------------------------------------------------- the solver
@@ -424,16 +254,16 @@ class TRPOSolver:
         memo answered. A deterministic function of its arguments.
         """
         r = np.asarray(reward)
-        key = (id(problem), int(seed), r.dtype.str, r.tobytes())
+        key = (_fingerprint(problem), int(seed), r.dtype.str, r.tobytes())
         memo, size = self._memo, self.config.memo_size
         hit = memo.get(key)
-        if hit is not None and hit[0] is problem:
+        if hit is not None:
             memo.move_to_end(key)
-            return hit[1], hit[2], False
+            return hit[0], hit[1], False
         result = self.solve(problem, np.asarray(r, float), seed=int(seed))
         t_pi, _ = self._policy_rows(problem, result.params, seed)
         if size:
-            memo[key] = (problem, result.params, t_pi)  # the problem held: its id stays unique
+            memo[key] = (result.params, t_pi)
             while len(memo) > size:
                 memo.popitem(last=False)
         return result.params, t_pi, True
@@ -458,19 +288,21 @@ class TRPOSolver:
         S, K = problem.num_states, problem.num_actions
         dtype = jnp.asarray(reward).dtype
 
-        def host(r, sd):
-            q, solved = self._q_and_solved(problem, r, int(sd))
+        def host(r, sd, *arrays):
+            q, solved = self._q_and_solved(_host_problem(problem, arrays), r, int(sd))
             return np.asarray(q, dtype), np.asarray(solved)
 
         shapes = (jax.ShapeDtypeStruct((S, K), dtype), jax.ShapeDtypeStruct((), jnp.bool_))
-        return jax.pure_callback(host, shapes, reward, seed, vmap_method="sequential")
+        return jax.pure_callback(
+            host, shapes, reward, seed, *_problem_arrays(problem), vmap_method="sequential"
+        )
 
     def seed_from_key(self, rng_key):
         """The chain's seed (() int32) drawn from a JAX key."""
         return jax.random.randint(rng_key, (), 0, np.iinfo(np.int32).max)
 
     def resolve_on_host(self, problem: Problem, warm: bool, params, reward, seed: int,
-                        targets=None):  # fmt: skip
+                        targets=None, *, width=None):  # fmt: skip
         """What the kernel's host callback runs (numpy in, numpy out; deterministic in ``seed``).
 
         ``warm`` false: the policy ``π_R`` of :meth:`solve_from_scratch`. ``warm`` true
@@ -480,11 +312,12 @@ class TRPOSolver:
         common random numbers (with ``resolve="scratch"`` the walk is not used and its rows
         are placeholders). Returns ``(params, T_π, inverse, walk_start, walk_index,
         walk_prob, truncated_mass, num_accepted, solved)`` in the problem's dtype (indices
-        int32).
+        int32); ``width``: the successors ``B`` kept per walk row (default
+        :func:`~birl.inference.trpo_kernel.walk_width`).
         """
         cfg, S, sim = self.config, problem.num_states, self.simulator
         dtype = np.dtype(problem.transition.dtype)
-        C, B = cfg.walk_width, tk.walk_width(problem)
+        C, B = cfg.walk_width, tk.walk_width(problem) if width is None else int(width)
         if warm:
             targets = None if targets is None else np.asarray(targets, float)
             result = self.solve(problem, np.asarray(reward, float), seed=int(seed),
@@ -514,7 +347,13 @@ class TRPOSolver:
         return tuple(np.asarray(a, k) for a, k in zip(arrays, kinds))
 
     def _resolve(self, problem, params, reward, seed, *, warm: bool, targets=None):
-        S, C, B = problem.num_states, self.config.walk_width, tk.walk_width(problem)
+        S, C = problem.num_states, self.config.walk_width
+        if self.config.resolve == "scratch":
+            B = 1  # the walk is not used
+        elif isinstance(problem.transition, jax.core.Tracer):
+            B = S  # the problem is an argument of the compiled chain: keep every successor
+        else:
+            B = tk.walk_width(problem)
         dtype = problem.transition.dtype
         kinds = [
             (params.shape, dtype),
@@ -528,13 +367,17 @@ class TRPOSolver:
             ((), jnp.bool_),
         ]
         shapes = tuple(jax.ShapeDtypeStruct(shape, kind) for shape, kind in kinds)  # fmt: skip
-        host = functools.partial(self.resolve_on_host, problem, warm)
-        if targets is None:
-            out = jax.pure_callback(host, shapes, params, reward, seed, vmap_method="sequential")
-        else:
-            out = jax.pure_callback(
-                host, shapes, params, reward, seed, targets, vmap_method="sequential"
-            )
+        arrays = _problem_arrays(problem)
+
+        def host(params, reward, seed, targets, *arrays):
+            return self.resolve_on_host(_host_problem(problem, arrays), warm, params, reward,
+                                        seed, None if targets.ndim == 0 else targets,
+                                        width=B)  # fmt: skip
+
+        no_targets = jnp.zeros((), reward.dtype) if targets is None else targets
+        out = jax.pure_callback(
+            host, shapes, params, reward, seed, no_targets, *arrays, vmap_method="sequential"
+        )
         state = tk.assemble_state(
             problem, reward, out[:7], baseline=self.config.staleness_baseline, seed=seed
         )

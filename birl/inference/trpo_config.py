@@ -92,11 +92,12 @@ class TRPOConfig:
     garage's 0, states whose best angle lies opposite the initial mean stall)."""
     explore_fraction: float = 0.8
     """A cold solve holds the policy's std above a floor that falls linearly from its initial
-    value to 0 over the first ``explore_fraction`` of ``cold_iterations``: the Gaussian
-    smooths the piecewise-constant ``Q(s, a)`` of an angle over a wide arc first and narrows
-    it gradually, so a state's mean is not caught on a plateau of a sector before it has
-    seen the better ones (a step that lowers the std below the floor is cut back to it,
-    which only shrinks its KL). ``0``: no floor."""
+    value to 0 over the first ``explore_fraction`` of ``cold_iterations``, and below its
+    initial value throughout: the Gaussian smooths the piecewise-constant ``Q(s, a)`` of an
+    angle over a wide arc first and narrows it gradually, so a state's mean is not caught on
+    a plateau of a sector before it has seen the better ones, while a std grown past the
+    circle (a uniform policy, whose mean has no gradient) cannot trap it. A step that leaves
+    the band is cut back to its edge. ``0``: no band."""
     onehot_max_states: int = 256
     """Append one-hot state indicators to the standardised features as network inputs when
     the problem has at most this many states, so that each state's mean can move on its own

@@ -10,12 +10,13 @@ On thesis Object-World settings (K = 16, exact lifted tensor, α = 5, uniform pr
   10 chains' seeds (each chain has its own target; their spread is the solver's randomness).
 * **cold** — a cold solve for the true reward from the random and the lifted start: seconds
   and the relative L1 gap of ``V`` (closed-form ``T_π``) to the lifted optimum.
-* **delayed acceptance** — a chain of :class:`~birl.inference.DelayedAcceptance` (δ = 0.1,
-  random-init TRPO): the share of proposals that reach stage 2, TRPO solves per 1,000
-  proposals, acceptance and proposals per second.
+* **delayed acceptance** — a chain of :class:`~birl.inference.DelayedAcceptance` (lattice
+  step ``--step-size``, random-init TRPO): the share of proposals that reach stage 2, TRPO
+  solves per 1,000 proposals, acceptance and proposals per second.
 
 Wall-clock on this machine's CPU (torch and XLA on one thread each).
-Run: ``python benchmarks/trpo.py [--settings 1,2] [--proposals N] [--solves N]``.
+Run: ``python benchmarks/trpo.py [--settings 1,2] [--proposals N] [--solves N]
+[--step-size δ] [--only-chain]``.
 """
 
 from __future__ import annotations
@@ -87,7 +88,7 @@ def cold_solves(world):
     return out
 
 
-def da_chain(world, demos, *, proposals, block=50, key=0):
+def da_chain(world, demos, *, proposals, step_size=0.1, block=50, key=0):
     """``(stage-2 share, TRPO solves per 1,000 proposals, acceptance, proposals/s)``."""
     from numpyro.infer.util import log_density
 
@@ -100,9 +101,10 @@ def da_chain(world, demos, *, proposals, block=50, key=0):
 
     solver = TRPOSolver(world.simulator, config=TRPOConfig(init_policy="random"))
     init, step = delayed_acceptance(problem=problem, trpo_solver=solver, log_density_fn=lp,
-                                    step_size=0.1, lower=-1.0, upper=1.0)  # fmt: skip
+                                    step_size=step_size, lower=-1.0, upper=1.0)  # fmt: skip
     k_init, k_lat, k_run = jax.random.split(jax.random.key(key), 3)
-    state = init(k_init, jax.random.randint(k_lat, (problem.num_states,), -10, 11))
+    m = round(1.0 / step_size)
+    state = init(k_init, jax.random.randint(k_lat, (problem.num_states,), -m, m + 1))
 
     @jax.jit
     def run(st, k):
@@ -122,28 +124,38 @@ def da_chain(world, demos, *, proposals, block=50, key=0):
     return float(passed.mean()), 1000.0 * solved.sum() / n, float(accepted.mean()), n / dt
 
 
+def report_solves(world, demos, setting, solves):
+    """Print the likelihood noise and the cold solves of one setting."""
+    before, after, chains = likelihood_noise(world, demos, solves=solves)
+    print(f"setting {setting}: log-likelihood sd at R_true over {solves} solves — "
+          f"before {before:.3f} nats, after {after:.3f} (one chain), {chains:.3f} across "
+          f"chains' seeds", flush=True)  # fmt: skip
+    cold = cold_solves(world)
+    print("  cold solves: " + ", ".join(
+        f"{k} start {s:.2f} s, V gap {100 * g:.2f}%" for k, (s, g) in cold.items()
+    ), flush=True)  # fmt: skip
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--settings", default="1,2")
     ap.add_argument("--proposals", type=int, default=400, help="delayed-acceptance proposals")
     ap.add_argument("--solves", type=int, default=10, help="solves of the noise measurement")
+    ap.add_argument("--step-size", type=float, default=0.1, help="lattice step (divides 1)")
+    ap.add_argument("--only-chain", action="store_true", help="the delayed-acceptance chain only")
     args = ap.parse_args()
     print(f"jax {jax.__version__}")
     for setting in [int(s) for s in args.settings.split(",")]:
         world = objectworld.thesis(setting=setting, seed=0)
         demos = world.demonstrations(jax.random.key(1))
-        before, after, chains = likelihood_noise(world, demos, solves=args.solves)
-        print(f"setting {setting}: log-likelihood sd at R_true over {args.solves} solves — "
-              f"before {before:.3f} nats, after {after:.3f} (one chain), {chains:.3f} across "
-              f"chains' seeds", flush=True)  # fmt: skip
-        cold = cold_solves(world)
-        print("  cold solves: " + ", ".join(
-            f"{k} start {s:.2f} s, V gap {100 * g:.2f}%" for k, (s, g) in cold.items()
-        ), flush=True)  # fmt: skip
-        share, per_1000, acc, rate = da_chain(world, demos, proposals=args.proposals)
-        print(f"  delayed acceptance: stage-2 share {share:.3f}, TRPO solves per 1,000 "
-              f"proposals {per_1000:.0f}, acceptance {acc:.3f}, {rate:.1f} proposals/s",
-              flush=True)  # fmt: skip
+        if not args.only_chain:
+            report_solves(world, demos, setting, args.solves)
+        share, per_1000, acc, rate = da_chain(
+            world, demos, proposals=args.proposals, step_size=args.step_size
+        )
+        print(f"setting {setting}: delayed acceptance (δ = {args.step_size:g}): stage-2 share "
+              f"{share:.3f}, TRPO solves per 1,000 proposals {per_1000:.0f}, acceptance "
+              f"{acc:.3f}, {rate:.1f} proposals/s", flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -101,14 +101,14 @@ def test_delayed_acceptance_chain_samples_the_trpo_posterior(small):
 
     A 2×2 thesis Object-World (S = 4, K = 4), reward lattice ``{−1, 0, 1}⁴`` (81 points),
     α = 1, 16 demonstrated pairs; ``Q_TRPO`` from a 5-iteration random-init TRPO solve, far
-    from ``Q*`` on purpose: the exact lifted posterior is 0.15–0.27 away in total variation
+    from ``Q*`` on purpose: the exact lifted posterior is 0.10–0.20 away in total variation
     on two states, so a chain that sampled the first stage's target would fail.
 
     Tolerance. 40,000 steps; the integrated autocorrelation times of the marginal
-    indicators measured 11–30 steps (acceptance ≈ 0.11 at δ = 1), so every marginal has an
-    effective sample size ≥ 1,300. The total variation of a 3-point marginal estimated from
-    ESS draws has mean ``≤ ½ Σ_k sqrt(2 p_k (1 − p_k) / (π·ESS)) ≤ 0.016``; the bound 0.05
-    on the worst of the 4 states is more than three times that (measured: 0.007).
+    indicators measured 9–22 steps (acceptance ≈ 0.15 at δ = 1), so every marginal has an
+    effective sample size ≥ 1,800. The total variation of a 3-point marginal estimated from
+    ESS draws has mean ``≤ ½ Σ_k sqrt(2 p_k (1 − p_k) / (π·ESS)) ≤ 0.014``; the bound 0.05
+    on the worst of the 4 states is more than three times that (measured: 0.020).
     """
     world, demos = small
     problem = world.problem

@@ -487,3 +487,17 @@ def test_crossvalidation_scores_every_pair_once(tmp_path):
         train_ids = json.loads((tmp_path / f"fold-{k}" / "fit.json").read_text())["train_ids"]
         assert not set(train_ids) & set(m.loc[m["fold"] == k, "segment_id"])
     assert (tmp_path / "summary.csv").is_file() and "2-fold" in res.notes
+
+
+def test_driving_birl_config_checks():
+    from birl.experiments.driving import DrivingBIRLConfig, thinning_for
+
+    with pytest.raises(ValueError, match="prior must be 'uniform' or 'gp'"):
+        DrivingBIRLConfig(prior="laplace")
+    with pytest.raises(ValueError, match="num_chains must be >= 2"):
+        DrivingBIRLConfig(num_chains=1)
+    with pytest.raises(ValueError, match=r"multiple of thinning \(10\) giving >= 4 draws"):
+        DrivingBIRLConfig(num_samples=30, max_samples=30)
+    with pytest.raises(ValueError, match="max_samples"):
+        DrivingBIRLConfig(num_samples=400, max_samples=200)
+    assert [thinning_for(n) for n in (1000, 30, 10, 7)] == [10, 6, 2, 1]

@@ -49,7 +49,7 @@ BIRL_METHODS = {
 
 @dataclass(frozen=True, kw_only=True)
 class DrivingBIRLConfig:
-    """PolicyWalk settings of a driving fit (ExactSolver; uniform prior on ``[−r_max, r_max]^S``).
+    """PolicyWalk settings of a driving fit (ExactSolver; uniform or GP prior).
 
     The sweep's learner has its own :class:`birl.experiments.methods.BIRLConfig`; this one
     adds the convergence protocol's round sizes and the number of draws the posterior
@@ -71,6 +71,11 @@ class DrivingBIRLConfig:
     step_size: float = 0.05
     """Initial lattice step δ."""
     r_max: float = 1.0
+    prior: str = "uniform"
+    """``"uniform"`` on ``[−r_max, r_max]^S``, or ``"gp"``: a Gaussian-process prior over the
+    problem's state features with the heuristic hyperparameters
+    (:func:`birl.models.gp_prior.fit_gp_hyperparameters`: median length scales,
+    ``σ_f = r_max / 2``, per-state variance at least δ²), which ties neighbouring bins."""
     max_switches: int = 128
     """:class:`~birl.inference.ExactSolver`'s greedy switches per re-solve before it falls back
     to policy iteration."""
@@ -94,6 +99,8 @@ class DrivingBIRLConfig:
             raise ValueError(
                 f"max_samples ({self.max_samples}) must be >= num_samples ({self.num_samples})"
             )
+        if self.prior not in ("uniform", "gp"):
+            raise ValueError(f"prior must be 'uniform' or 'gp'; got {self.prior!r}")
         if int(self.predictive_draws) < 0:
             raise ValueError(f"predictive_draws must be >= 0; got {self.predictive_draws}")
 
@@ -239,12 +246,22 @@ def fit_birl(
     config = DrivingBIRLConfig() if config is None else config
     if not problem.is_continuous:
         raise ValueError("fit_birl needs a continuous-action problem (candidate means)")
+    prior_kwargs, model_problem = {}, problem.replace(features=None, info={})
+    if config.prior == "gp":
+        from birl.models.gp_prior import fit_gp_hyperparameters
+
+        if problem.features is None:
+            raise ValueError("prior='gp' needs a problem with state features (S, F)")
+        prior_kwargs["gp"] = fit_gp_hyperparameters(
+            np.asarray(problem.features), r_max=config.r_max, min_jitter=config.step_size**2
+        )
+        model_problem = problem.replace(info={})
     bar = _Progress(config, label)
     t0 = time.perf_counter()
     try:
         out = run_until_converged(
             birl_model,
-            problem.replace(features=None, info={}),
+            model_problem,
             demos,
             rng_key=rng_key,
             num_warmup=config.num_warmup,
@@ -258,9 +275,10 @@ def fit_birl(
             solver=ExactSolver(max_switches=config.max_switches),
             warn=False,
             callback=bar,
-            prior="uniform",
+            prior=config.prior,
             r_max=config.r_max,
             alpha=config.alpha,
+            **prior_kwargs,
         )
     finally:
         bar.close()

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from numpyro.infer import MCMC
 
-from birl.experiments.checkpoint import run_policywalk
+from birl.experiments.checkpoint import clear_compiled_cache, run_policywalk
 from birl.experiments.converge import run_until_converged
 from birl.inference import ExactSolver, PolicyWalk
 from birl.models import birl_model
@@ -101,13 +101,13 @@ def test_gp_prior_chains_share_one_compilation():
     gp2 = GPPrior(lengthscales=0.7, variance=0.5, jitter=0.2)
     with compilations() as names:
         run = _run(other, other_demos, 1, prior="gp", gp=gp2)
-    assert [n for n in names if "collect" in n] == []
-    # The chain scores the second prior, not the first: its lp is the full log density.
-    kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5)
-    st = kernel.init(jax.random.key(0), 0, None, (other, other_demos), {"prior": "gp", "gp": gp2})
-    p = gp2.precision(other.features)
-    np.testing.assert_allclose(st.gaussian.precision, p, rtol=1e-5, atol=1e-5)
-    assert run.reward.shape == (2, 40, 3)
+    assert names == []
+    # The shared programs run the second prior, not the first: the draws equal those of
+    # programs compiled for it alone.
+    clear_compiled_cache()
+    fresh = _run(other, other_demos, 1, prior="gp", gp=gp2)
+    np.testing.assert_array_equal(run.reward, fresh.reward)
+    np.testing.assert_array_equal(run.sample_stats["lp"], fresh.sample_stats["lp"])
 
 
 def test_second_run_until_converged_compiles_nothing():

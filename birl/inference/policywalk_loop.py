@@ -13,7 +13,7 @@ and options reuses one compilation, in this process.
   recording chosen fields of the state after each block.
 * :func:`init` is the kernel's ``init`` compiled the same way. A full-Gaussian reward prior
   (``birl_model(prior="gp")``) is read from the model's site with NumPy (the precision in
-  float64), so that ``init`` runs eagerly; its compiled pieces are cached per shape too.
+  float64) and enters the program as data: its mean, Cholesky factor and precision.
 * ``MCMC(PolicyWalk(...), progress_bar=False).run`` runs its chains through :func:`collect`:
   the loop of ``numpyro.infer.mcmc`` is routed here for a PolicyWalk kernel (any other
   kernel, a progress bar, a model argument that is not a ``(Problem, Demonstrations)`` pair,
@@ -194,11 +194,7 @@ def _sample_spec(kernel, problem: Problem, model_kwargs: dict, gaussian: bool) -
     """The static argument of :func:`collect`: what the compiled step depends on."""
     static = problem_leaves(problem)[1]
     kwargs = dict(model_kwargs)
-    key_kwargs, key_features = kwargs, static.features
-    if gaussian and _leaves_gaussian_site_out(kernel.model):
-        # The step leaves the reward site out: its features and hyperparameters are unused.
-        key_kwargs = {k: v for k, v in kwargs.items() if k != "gp"}
-        key_features = None
+    key_kwargs, key_features = _without_gaussian_site(kernel, kwargs, static, gaussian)
     key = (
         kernel._sample_key(),
         _fingerprint(key_kwargs),
@@ -209,16 +205,28 @@ def _sample_spec(kernel, problem: Problem, model_kwargs: dict, gaussian: bool) -
     return _Static(key, (kernel, kwargs, static))
 
 
-def _init_spec(kernel, problem: Problem, model_kwargs: dict) -> _Static:
+def _init_spec(kernel, problem: Problem, model_kwargs: dict, gaussian: bool) -> _Static:
+    """The static argument of :func:`init` (a Gaussian reward site's values are data)."""
     static = problem_leaves(problem)[1]
     kwargs = dict(model_kwargs)
+    key_kwargs, key_features = _without_gaussian_site(kernel, kwargs, static, gaussian)
     key = (
         kernel._init_key(),
-        _fingerprint(kwargs),
+        _fingerprint(key_kwargs),
         static._replace(features=None),
-        _fingerprint(static.features),
+        _fingerprint(key_features),
+        gaussian,
     )
     return _Static(key, (kernel, kwargs, static))
+
+
+def _without_gaussian_site(kernel, kwargs, static, gaussian):
+    """The keyword arguments and features that key a program: with a Gaussian reward site
+    of :func:`birl.models.birl_model`, neither ``gp=`` nor the features (they only build
+    that site, which the programs take as data or leave out)."""
+    if gaussian and _leaves_gaussian_site_out(kernel.model):
+        return {k: v for k, v in kwargs.items() if k != "gp"}, None
+    return kwargs, static.features
 
 
 # --------------------------------------------------------------------------- programs
@@ -294,26 +302,37 @@ def collect(
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _init_program(spec, rng_key, problem_arrays, demo_arrays, num_warmup):
+def _init_program(spec, rng_key, problem_arrays, demo_arrays, num_warmup, site):
     kernel, kwargs, static = spec.value
     args = (_rebuild_problem(problem_arrays, static), ArrayDemonstrations(*demo_arrays))
+    if site is not None:  # a full-Gaussian reward site: its constants are arguments
+        (loc, scale_tril), gaussian = site
+        fn = dist.MultivariateNormal(loc, scale_tril=scale_tril)
+        kernel = kernel._with_reward_site(fn, gaussian)
     return kernel.init(rng_key, num_warmup, None, args, kwargs)
 
 
 def init(kernel, rng_key, num_warmup, problem: Problem, demo_arrays, model_kwargs: dict):
     """The kernel's initial state, compiled once per shape and options.
 
-    A model whose reward site needs concrete values while it is traced (a full-Gaussian
-    prior read with NumPy) is initialised eagerly instead.
+    A full-Gaussian reward site (read with NumPy, the precision in float64) enters the
+    program as data: its mean, Cholesky factor and precision are arguments.
     """
     num_warmup = jnp.asarray(num_warmup, jnp.int32)
     demo_arrays = tuple(jnp.asarray(x) for x in demo_arrays)
-    args = (problem, ArrayDemonstrations(*demo_arrays))
-    if kernel._needs_eager_init(problem, args[1], model_kwargs):
-        return kernel.init(rng_key, num_warmup, None, args, dict(model_kwargs))
-    spec = _init_spec(kernel, problem, model_kwargs)
+    gaussian = kernel._gaussian_site(problem, ArrayDemonstrations(*demo_arrays), model_kwargs)
+    site = None
+    if gaussian is not None:
+        fn, constants = gaussian
+        site = ((jnp.asarray(fn.loc), jnp.asarray(fn.scale_tril)), constants)
+    spec = _init_spec(kernel, problem, model_kwargs, gaussian is not None)
     arrays = problem_leaves(problem)[0]
-    return _init_program(spec, rng_key, arrays, demo_arrays, num_warmup)
+    try:
+        return _init_program(spec, rng_key, arrays, demo_arrays, num_warmup, site)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        # A model that reads its arguments with NumPy: initialised eagerly.
+        args = (problem, ArrayDemonstrations(*demo_arrays))
+        return kernel.init(rng_key, num_warmup, None, args, dict(model_kwargs))
 
 
 def clear_compiled() -> None:

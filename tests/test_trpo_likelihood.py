@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from birl.domains import objectworld
+from birl.domains import objectworld_thesis as ot
 from birl.domains.objectworld_thesis import simulate
+from birl.inference import trpo_transition as tt
 from birl.inference.trpo import TRPOConfig, TRPOSolver
 from birl.inference.trpo_kernel import estimate_rows
 from birl.inference.trpo_transition import (
@@ -42,6 +44,33 @@ def test_closed_form_policy_transition_matches_the_world(world):
     np.testing.assert_allclose(t, mc, atol=0.012)  # ≥ 5 standard errors of a 40,000-draw row
     with pytest.raises(ValueError, match=r"means must have shape \(9,\); got \(4,\)"):
         t_fn(np.zeros(4), 0.1)
+
+
+@pytest.mark.parametrize("move_rule", ["nearest_cell", "compass"])
+def test_restated_sector_maths_agree_with_the_domain(move_rule):
+    np.testing.assert_array_equal(tt.DIRECTIONS, ot.DIRECTIONS)
+    bounds = tt.sector_bounds(move_rule)
+    np.testing.assert_allclose(bounds, ot.sector_bounds(move_rule), atol=0)
+    means = np.linspace(-3.0, 9.0, 13)
+    for std in (0.05, 0.7, 3.0):
+        np.testing.assert_allclose(
+            tt.sector_probabilities(bounds, means, std, 0.8),
+            ot.sector_probabilities(means, std, move_prob=0.8, move_rule=move_rule),
+            atol=1e-14,
+        )
+    world = objectworld.thesis(n=3, num_colour1=1, num_colour2=1, move_rule=move_rule, seed=0)
+    dyn = thesis_policy_transition(world.config)
+    np.testing.assert_allclose(
+        dyn(np.full(9, world.means[3]), world.config.sigma), world.exact_transition[:, 3],
+        atol=1e-12,
+    )  # fmt: skip
+    # single actions: the simulator's own successor distribution
+    rng = np.random.default_rng(1)
+    states, actions = np.repeat(np.arange(9), 3), rng.uniform(0, 2 * np.pi, 27)
+    rows = dyn.action_rows(states, actions)
+    draws = np.stack([world.simulator(states, actions, rng) for _ in range(20_000)], axis=1)
+    mc = np.stack([np.bincount(d, minlength=9) / d.size for d in draws])
+    np.testing.assert_allclose(rows, mc, atol=0.015)
 
 
 def test_closed_form_is_recognised_for_the_thesis_simulator_only(world):

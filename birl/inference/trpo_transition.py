@@ -8,23 +8,26 @@ to neighbour ``j`` with the sector probability
     T_π[s, s'] = Σ_j P_j(s) · 1[s' = clamp(s + d_j)],
 
 the same integral as the world's exact lifted tensor, with the policy's mean and std in
-place of a candidate's (:func:`birl.domains.objectworld_thesis.sector_probabilities`). With
+place of a candidate's (the domain's ``sector_probabilities``, restated here from the
+world's configuration: ``birl.inference`` does not import the domains). With
 it ``V^π = (I − γT_π)⁻¹ R`` carries no Monte Carlo noise at all, and the TRPO likelihood is a
 function of the reward without any random numbers in ``T_π``.
 
 :func:`closed_form_policy_transition` recognises the thesis world's simulator (its bound
 method ``world.simulator``/``world.step`` or ``functools.partial(simulate, config)``) and
 returns ``None`` for any other, where the solver falls back to the common-random-number
-Monte Carlo estimate. numpy only; the domain module is imported only when its simulator is
-handed in.
+Monte Carlo estimate (it compares module and function names; nothing is imported). numpy
+and scipy only.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 
 import numpy as np
+from scipy.special import ndtr
 
 __all__ = [
     "PolicyTransition",
@@ -37,6 +40,40 @@ __all__ = [
 PolicyTransition = Callable[[np.ndarray, float], np.ndarray]
 
 _THESIS_MODULE = "birl.domains.objectworld_thesis"
+_TWO_PI = 2.0 * math.pi
+
+#: The world's 8 neighbour displacements ``(dx, dy)``, sector ``j`` centred on ``j·π/4``
+#: (``birl.domains.objectworld_thesis.DIRECTIONS``; ``birl.inference`` does not import the
+#: domains, the tests check the two agree).
+DIRECTIONS = np.array([(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1)])
+
+
+def sector_bounds(move_rule: str) -> np.ndarray:
+    """``(a_j, b_j)`` of the angles that move to ``DIRECTIONS[j]``, shape (8, 2): half-widths
+    ``π/6`` (axes) and ``π/12`` (diagonals) for ``"nearest_cell"``, ``π/8`` for ``"compass"``."""
+    centre = np.arange(8) * math.pi / 4
+    if move_rule == "compass":
+        half = np.full(8, math.pi / 8)
+    elif move_rule == "nearest_cell":
+        half = np.where(np.arange(8) % 2 == 0, math.pi / 6, math.pi / 12)
+    else:
+        raise ValueError(f"move_rule must be 'nearest_cell' or 'compass'; got {move_rule!r}")
+    return np.stack([centre - half, centre + half], axis=1)
+
+
+def sector_probabilities(bounds, means, std: float, move_prob: float) -> np.ndarray:
+    """``P[s, j] = move_prob · P(φ ∈ sector j | φ ~ wrapped N(means[s], std²)) + (1 − move_prob)
+    · |sector j| / 2π``, shape (S, 8): the wrapped normal's mass as differences of normal CDFs
+    over the images ``2πm``, ``|m| ≤ 2 + ⌈6·std/2π⌉``."""
+    mu = np.mod(np.atleast_1d(np.asarray(means, dtype=float)), _TWO_PI)
+    m = 2 + math.ceil(6.0 * std / _TWO_PI)
+    shifts = _TWO_PI * np.arange(-m, m + 1)
+    lo = (bounds[None, :, 0, None] + shifts - mu[:, None, None]) / std
+    hi = (bounds[None, :, 1, None] + shifts - mu[:, None, None]) / std
+    gauss = (ndtr(hi) - ndtr(lo)).sum(-1)
+    gauss /= gauss.sum(-1, keepdims=True)
+    uniform = (bounds[:, 1] - bounds[:, 0]) / _TWO_PI
+    return move_prob * gauss + (1.0 - move_prob) * uniform[None, :]
 
 
 class ThesisDynamics:
@@ -48,9 +85,6 @@ class ThesisDynamics:
     """
 
     def __init__(self, config):
-        from birl.domains.objectworld_thesis import DIRECTIONS, sector_bounds, sector_probabilities
-
-        self._sectors = sector_probabilities
         self.n, self.move_prob = int(config.n), float(config.move_prob)
         self.move_rule = config.move_rule
         n = self.n
@@ -65,15 +99,15 @@ class ThesisDynamics:
         self._lookup = np.full((3, 3), -1)  # (dx + 1, dy + 1) -> direction index
         for j, (dx, dy) in enumerate(DIRECTIONS):
             self._lookup[dx + 1, dy + 1] = j
-        bounds = sector_bounds(self.move_rule)
-        self._uniform = (bounds[:, 1] - bounds[:, 0]) / (2.0 * np.pi)
+        self._bounds = sector_bounds(self.move_rule)
+        self._uniform = (self._bounds[:, 1] - self._bounds[:, 0]) / _TWO_PI
 
     def __call__(self, means, std) -> np.ndarray:
         S = self.n * self.n
         means = np.asarray(means, dtype=float)
         if means.shape != (S,):
             raise ValueError(f"means must have shape ({S},); got {means.shape}")
-        p = self._sectors(means, float(std), move_prob=self.move_prob, move_rule=self.move_rule)
+        p = sector_probabilities(self._bounds, means, float(std), self.move_prob)
         return np.bincount(self._flat, weights=p.reshape(-1), minlength=S * S).reshape(S, S)
 
     def direction(self, actions) -> np.ndarray:

@@ -26,8 +26,6 @@ recomputed from the exact lattice coordinates every :data:`PRIOR_REFRESH` iterat
 
 from __future__ import annotations
 
-import copy
-import functools
 import math
 from functools import partial
 from typing import Any, NamedTuple
@@ -318,28 +316,6 @@ def _refresh_gaussian(gauss: GaussianPrior, reward) -> GaussianPriorState:
     return GaussianPriorState(u=u, log_prior=gauss.log_norm - 0.5 * jnp.dot(x, u))
 
 
-class _ReplaceSite:
-    """``model`` with the distribution of its sample site ``name`` replaced by ``fn``."""
-
-    def __init__(self, model, name, fn):
-        self.model, self.name, self.fn = model, name, fn
-        functools.update_wrapper(self, model)
-
-    def __call__(self, *args, **kwargs):
-        with _SiteFn(self.name, self.fn):
-            return self.model(*args, **kwargs)
-
-
-class _SiteFn(numpyro.primitives.Messenger):
-    def __init__(self, name, fn):
-        self.name, self.site_fn = name, fn
-        super().__init__()
-
-    def process_message(self, msg):
-        if msg["type"] == "sample" and msg["name"] == self.name:
-            msg["fn"] = self.site_fn
-
-
 #: Target acceptance rate of the ``log α`` random walk (one dimension: Roberts et al. 1997).
 ALPHA_TARGET_ACCEPT = 0.44
 ADAPT_MODES = (True, False, "global", "per_state")
@@ -540,28 +516,6 @@ class PolicyWalk(MCMCKernel):
             self.alpha_step_size,
             self.max_step_size,
         )
-
-    def _gaussian_site(self, problem, demos, model_kwargs):
-        """``(site distribution, GaussianPrior)`` of a full-Gaussian reward site (its
-        constants read with NumPy), or ``None`` for any other prior."""
-        n, k = problem.num_states, problem.num_actions
-        dtype = problem.transition.dtype
-        kwargs = dict(model_kwargs, q_values=jnp.zeros((n, k), dtype))
-        seeded = numpyro.handlers.seed(self._model, jax.random.key(0))
-        tr = numpyro.handlers.trace(seeded).get_trace(problem, demos, **kwargs)
-        site = tr.get("reward")
-        if site is None or site["type"] != "sample":
-            return None
-        gaussian = _gaussian_from_site(site["fn"], n, dtype)
-        return None if gaussian is None else (site["fn"], gaussian)
-
-    def _with_reward_site(self, fn, gaussian: GaussianPrior):
-        """A copy whose model draws ``reward`` from ``fn`` (e.g. with traced parameters) and
-        whose ``init`` takes the prior's constants from ``gaussian``."""
-        kernel = copy.copy(self)
-        kernel._model = _ReplaceSite(self._model, "reward", fn)
-        kernel._gaussian_constants = gaussian
-        return kernel
 
     # ------------------------------------------------------------------ helpers
     @staticmethod

@@ -28,6 +28,7 @@ GP prior on one problem shape share one compilation.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import hashlib
@@ -37,6 +38,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import numpyro
 import numpyro.distributions as dist
 import numpyro.infer.mcmc as _numpyro_mcmc
 from jax import lax
@@ -229,6 +231,55 @@ def _without_gaussian_site(kernel, kwargs, static, gaussian):
     return kwargs, static.features
 
 
+# --------------------------------------------------------------------------- Gaussian site
+def _gaussian_site(kernel, problem: Problem, demos, model_kwargs: dict):
+    """``(site distribution, GaussianPrior)`` of a full-Gaussian reward site (its constants
+    read with NumPy), or ``None`` for any other prior."""
+    from birl.inference.policywalk import _gaussian_from_site
+
+    n, k = problem.num_states, problem.num_actions
+    dtype = problem.transition.dtype
+    kwargs = dict(model_kwargs, q_values=jnp.zeros((n, k), dtype))
+    seeded = numpyro.handlers.seed(kernel.model, jax.random.key(0))
+    tr = numpyro.handlers.trace(seeded).get_trace(problem, demos, **kwargs)
+    site = tr.get("reward")
+    if site is None or site["type"] != "sample":
+        return None
+    gaussian = _gaussian_from_site(site["fn"], n, dtype)
+    return None if gaussian is None else (site["fn"], gaussian)
+
+
+def _with_reward_site(kernel, fn, gaussian):
+    """A copy of ``kernel`` whose model draws ``reward`` from ``fn`` (with traced parameters)
+    and whose ``init`` takes the prior's constants from ``gaussian``."""
+    kernel = copy.copy(kernel)
+    kernel._model = _ReplaceSite(kernel.model, "reward", fn)
+    kernel._gaussian_constants = gaussian
+    return kernel
+
+
+class _ReplaceSite:
+    """``model`` with the distribution of its sample site ``name`` replaced by ``fn``."""
+
+    def __init__(self, model, name, fn):
+        self.model, self.name, self.fn = model, name, fn
+        functools.update_wrapper(self, model)
+
+    def __call__(self, *args, **kwargs):
+        with _SiteFn(self.name, self.fn):
+            return self.model(*args, **kwargs)
+
+
+class _SiteFn(numpyro.primitives.Messenger):
+    def __init__(self, name, fn):
+        self.name, self.site_fn = name, fn
+        super().__init__()
+
+    def process_message(self, msg):
+        if msg["type"] == "sample" and msg["name"] == self.name:
+            msg["fn"] = self.site_fn
+
+
 # --------------------------------------------------------------------------- programs
 def _record(state, fields, remove_sites):
     """The recorded fields of ``state`` (``"z"`` without ``remove_sites``), as a tuple."""
@@ -308,7 +359,7 @@ def _init_program(spec, rng_key, problem_arrays, demo_arrays, num_warmup, site):
     if site is not None:  # a full-Gaussian reward site: its constants are arguments
         (loc, scale_tril), gaussian = site
         fn = dist.MultivariateNormal(loc, scale_tril=scale_tril)
-        kernel = kernel._with_reward_site(fn, gaussian)
+        kernel = _with_reward_site(kernel, fn, gaussian)
     return kernel.init(rng_key, num_warmup, None, args, kwargs)
 
 
@@ -320,7 +371,7 @@ def init(kernel, rng_key, num_warmup, problem: Problem, demo_arrays, model_kwarg
     """
     num_warmup = jnp.asarray(num_warmup, jnp.int32)
     demo_arrays = tuple(jnp.asarray(x) for x in demo_arrays)
-    gaussian = kernel._gaussian_site(problem, ArrayDemonstrations(*demo_arrays), model_kwargs)
+    gaussian = _gaussian_site(kernel, problem, ArrayDemonstrations(*demo_arrays), model_kwargs)
     site = None
     if gaussian is not None:
         fn, constants = gaussian

@@ -19,8 +19,9 @@ a Bayesian method. :data:`METHODS` registers them by name:
                   (Alg. 7/8, :mod:`birl.experiments.online_model`), never the exact tensor
 ``birl-gp``       the same with ``prior="gp"`` — registered only if
                   :func:`birl.models.birl_model` accepts it (``"gp" in birl.models.PRIORS``)
-``birl-trpo``     PolicyWalk + ``TRPOSolver`` — registered only if ``birl.inference.trpo``
-                  imports (it needs torch)
+``birl-trpo``     PolicyWalk on ``Q_TRPO(R)`` with delayed acceptance (the exact lifted
+                  posterior screens each proposal; :mod:`birl.experiments.trpo_method`) —
+                  registered only if ``birl.inference.trpo`` imports (it needs torch)
 ``birl-nuts``     NUTS (:func:`birl.inference.run_nuts`, the implicit derivative of ``Q*``),
                   uniform prior on ``[-1, 1]^S``, α as ``birl-exact``, 4 chains (see
                   :class:`NUTSConfig`)
@@ -41,9 +42,9 @@ fixed length; its R-hat and ESS are recorded too. Speeds are measured in ``bench
 
 ``birl-gp`` uses the heuristic GP hyperparameters of each trial's features
 (:func:`birl.models.gp_prior.fit_gp_hyperparameters`: median length scales, ``σ_f = r_max / 2``,
-per-state variance ``ε ≥ δ²``). ``birl-trpo`` runs 2 chains × (500 + 2,000) iterations,
-every 5th recorded, with cut TRPO batches (:func:`_quick_trpo_config`): every stale proposal
-is a TRPO re-solve on the host.
+per-state variance ``ε ≥ δ²``). ``birl-trpo`` runs 4 chains × (250 + 1,000) delayed-acceptance
+iterations at δ = 0.25; every distinct reward that passes the exact screen is a TRPO solve on
+the host, and the trial also reports the TRPO policy's own ILE.
 """
 
 from __future__ import annotations
@@ -110,7 +111,11 @@ def _birl(world, demos: Demonstrations, rng_key, config: BIRLConfig) -> TrialRes
         prior_kwargs["gp"] = fit_gp_hyperparameters(
             problem.features, r_max=config.r_max, min_jitter=config.step_size**2
         )
-    elif config.solver == "exact":
+    if config.solver == "trpo":
+        from birl.experiments.trpo_method import trpo_trial
+
+        return trpo_trial(world, demos, rng_key, config, _trpo_solver(world, config.trpo))
+    if config.prior != "gp" and config.solver == "exact":
         # The likelihood does not read the features; without them the lifted MDP is the
         # same for every trial of a setting, and so is the compiled chain.
         problem = problem.replace(features=None, info={})
@@ -344,13 +349,11 @@ def _trpo_available() -> str | None:
 
 
 def _quick_trpo_config():
-    """TRPO settings of the ``birl-trpo`` row: every stale proposal is a warm TRPO solve, so
-    the batches and iteration counts are cut (2,000 steps, 60 cold / 8 warm iterations, as
-    ``benchmarks/trpo_ile.py``) to keep a trial to a minute; the solver's own defaults are
-    5,000 steps, 100 / 10."""
-    from birl.inference.trpo_kernel import TRPOConfig
+    """TRPO settings of the ``birl-trpo`` row: the solver's defaults (``resolve="scratch"``:
+    ``Q_TRPO(R)`` a function of the reward; the lifted cold start, the vine batch)."""
+    from birl.inference.trpo_config import TRPOConfig
 
-    return TRPOConfig(batch_size=2000, cold_iterations=60, warm_iterations=8)
+    return TRPOConfig()
 
 
 def _registry():
@@ -402,14 +405,16 @@ def _registry():
             _birl,
             BIRLConfig(
                 solver="trpo",
-                num_chains=2,
-                num_warmup=500,
-                num_samples=2000,
-                thinning=5,
+                step_size=0.25,
+                num_chains=4,
+                num_warmup=250,
+                num_samples=1000,
+                thinning=1,
                 trpo=_quick_trpo_config(),
             ),
             "birl",
-            "PolicyWalk, TRPO solver, uniform prior on [-1, 1], step 0.1",
+            "PolicyWalk on Q_TRPO with delayed acceptance (exact lifted screen), uniform prior "
+            "on [-1, 1], step 0.25, 4 chains",
         )
     else:
         unavailable["birl-trpo"] = why

@@ -1,0 +1,111 @@
+"""``birl-trpo``: the thesis's method as a valid MCMC — PolicyWalk on ``Q_TRPO`` with delayed
+acceptance.
+
+The chain targets the lattice posterior ``p(R) Π_i p(a_i | s_i; α Q_TRPO(R))``, where
+``Q_TRPO(R)`` is the Q of the Gaussian policy a TRPO solve finds for ``R`` from an
+``R``-dependent start with random numbers fixed for the whole chain
+(:class:`birl.inference.trpo.TRPOSolver`, ``resolve="scratch"``), so the likelihood is a
+function of the reward alone. Each proposal is screened by the exact lifted solver's
+posterior and a TRPO solve runs only for the proposals that pass, with the second-stage ratio
+that keeps the TRPO posterior invariant (:class:`birl.inference.DelayedAcceptance`,
+Christen & Fox 2005).
+
+A trial runs ``num_chains`` chains from random lattice points one after another
+(``MCMC(..., chain_method="sequential")``), reports the worst-state rank-normalised R-hat
+and the least bulk ESS against the PolicyWalk thresholds (1.05, 400), the share of proposals
+that reached the second stage and the TRPO solves per 1,000 proposals, and — beside the
+posterior-mean reward's ILE that every method gets — the ILE of the TRPO policy itself: a
+cold TRPO solve for the posterior-mean reward, evaluated under the true reward on the exact
+dynamics (thesis Object-World, closed-form ``T_π``).
+
+Every distinct proposed reward that passes stage 1 costs a TRPO solve, so a trial is far
+slower than one of ``birl-exact`` (``benchmarks/trpo_ile.py`` measures it).
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import numpy as np
+
+from birl.experiments.method_configs import BIRLConfig, TrialResult
+from birl.inference.convergence import summarise_convergence
+from birl.models import Demonstrations, birl_model
+
+__all__ = ["trpo_trial"]
+
+
+def _trpo_policy_ile(world, solver, problem, reward_mean, seed: int) -> dict:
+    """ILE (p = 1, 2) of the TRPO policy for ``reward_mean`` under the true reward."""
+    from birl.inference.trpo_kernel import policy_means, trpo_policy_value
+    from birl.inference.trpo_transition import thesis_policy_transition
+
+    result = solver.solve(problem, np.asarray(reward_mean, dtype=np.float64), seed=seed)
+    means, std = policy_means(problem, result.params, solver.config)
+    t_pi = thesis_policy_transition(world.config)(means, std)
+    v = trpo_policy_value(problem, world.true_reward, result.params, transition=t_pi)
+    gap = np.asarray(world.expert_value, dtype=np.float64) - np.asarray(v, dtype=np.float64)
+    return {
+        "trpo_policy_ile_p1": float(np.abs(gap).sum()),
+        "trpo_policy_ile_p2": float(np.sqrt((gap**2).sum())),
+    }
+
+
+def trpo_trial(world, demos: Demonstrations, rng_key, config: BIRLConfig, solver) -> TrialResult:
+    """One ``birl-trpo`` trial (module docstring): delayed-acceptance chains on ``Q_TRPO``."""
+    from numpyro.infer import MCMC
+
+    from birl.inference import DelayedAcceptance
+
+    start = time.perf_counter()
+    problem = world.problem
+    kernel = DelayedAcceptance(birl_model, trpo_solver=solver, step_size=config.step_size)
+    mcmc = MCMC(
+        kernel,
+        num_warmup=config.num_warmup,
+        num_samples=config.num_samples,
+        num_chains=config.num_chains,
+        thinning=config.thinning,
+        chain_method="sequential",
+        progress_bar=False,
+    )
+    chain_key, solve_key = jax.random.split(rng_key)
+    mcmc.run(
+        chain_key,
+        problem,
+        demos,
+        prior=config.prior,
+        r_max=config.r_max,
+        alpha=config.alpha,
+        extra_fields=("passed_first", "trpo_solved", "accept_prob", "is_accepted"),
+    )
+    draws = np.asarray(mcmc.get_samples(group_by_chain=True)["reward"], dtype=np.float64)
+    extra = mcmc.get_extra_fields(group_by_chain=True)
+    passed = np.asarray(extra["passed_first"])
+    summary = summarise_convergence(draws, rhat_max=config.rhat_max, ess_min=config.ess_min)
+    reward = draws.reshape(-1, draws.shape[-1]).mean(axis=0)
+    seed = int(jax.random.randint(solve_key, (), 0, 2**31 - 1))
+    diagnostics = {
+        "converged": bool(summary.converged),
+        "rhat_max": float(summary.rhat_max),
+        "ess_bulk_min": float(summary.ess_bulk_min),
+        "acceptance_rate": float(np.mean(np.asarray(extra["accept_prob"]))),
+        "stage2_share": float(passed.mean()),
+        "trpo_solves_per_1000": 1000.0 * float(np.asarray(extra["trpo_solved"]).mean()),
+        **_trpo_policy_ile(world, solver, problem, reward, seed),
+    }
+    stats = {
+        "accept_prob": np.asarray(extra["accept_prob"]),
+        "is_accepted": np.asarray(extra["is_accepted"]),
+        "passed_first": passed,
+        "trpo_solved": np.asarray(extra["trpo_solved"]),
+    }
+    return TrialResult(
+        method="birl-trpo",
+        reward=reward,
+        wall_time=time.perf_counter() - start,
+        posterior=draws,
+        sample_stats=stats,
+        diagnostics=diagnostics,
+    )

@@ -9,17 +9,28 @@ Run Table 6.1 (2 worker processes) and write its report under ``runs/table61/rep
 
 * :mod:`~birl.experiments.methods` — the learners behind one signature
   ``method(world, demos, rng_key, config) -> TrialResult`` and their registry
-  :data:`METHODS`;
+  :data:`METHODS` (configurations in :mod:`~birl.experiments.method_configs`; the online
+  Monte Carlo MDP of ``birl-mc`` in :mod:`~birl.experiments.online_model`; the
+  delayed-acceptance TRPO chains of ``birl-trpo`` in :mod:`~birl.experiments.trpo_method`);
 * :mod:`~birl.experiments.trials` — one trial: seeds derived from a root seed, world,
   demonstrations, fit and ILE/EVD (:func:`run_trial`);
 * :mod:`~birl.experiments.runner` — the sweep on Dask, written trial by trial and atomically,
-  resumable (:func:`run_experiment`, :func:`experiment_command`);
+  resumable (:func:`run_experiment`, :func:`experiment_command`; tasks and the scheduler in
+  :mod:`~birl.experiments.tasks`);
 * :mod:`~birl.experiments.checkpoint` — PolicyWalk chains in checkpointed blocks
   (:func:`run_policywalk`);
 * :mod:`~birl.experiments.converge` — chains extended until they have mixed
   (:func:`run_until_converged`);
 * :mod:`~birl.experiments.table61` — tables, figures, diagnostics and an HTML index of a run
-  (:func:`build_report`).
+  (:func:`build_report`; its tables and convergence shares in
+  :mod:`~birl.experiments.table61_tables`);
+* driving: :mod:`~birl.experiments.driving` (BIRL fits of the driving domains,
+  :class:`DrivingBIRLConfig`, :func:`fit_birl`), :mod:`~birl.experiments.carfollowing` (fit on
+  training pairs, save, evaluate on any pairs file, cross-validate) and
+  :mod:`~birl.experiments.highway` (the on-ramp merge) — loaded on first use.
+
+The domains (:mod:`birl.domains`) hold data and simulators; everything here runs them.
+Importing this package loads neither torch nor dask.
 """
 
 from birl.experiments.checkpoint import PolicyWalkRun, run_policywalk
@@ -48,6 +59,10 @@ from birl.experiments.runner import (
 from birl.experiments.trials import TrialOutcome, TrialSeeds, build_trial, run_trial, trial_seeds
 
 __all__ = [
+    "BIRLFit",
+    "CarFollowingFit",
+    "CarFollowingResult",
+    "DrivingBIRLConfig",
     "ConvergedRun",
     "NotConvergedWarning",
     "DEFAULT_METHODS",
@@ -67,12 +82,20 @@ __all__ = [
     "TrialSeeds",
     "available_methods",
     "build_report",
+    "crossvalidate_carfollowing",
+    "evaluate_carfollowing",
+    "evaluate_scenario",
+    "fit_birl",
+    "fit_carfollowing",
+    "fit_scenario",
     "build_trial",
     "experiment_command",
     "get_method",
     "parse_methods",
     "parse_settings",
+    "run_carfollowing",
     "run_experiment",
+    "run_highway_demo",
     "run_policywalk",
     "run_until_converged",
     "run_trial",
@@ -80,10 +103,28 @@ __all__ = [
 ]
 
 
-def __getattr__(name):
-    # The report imports matplotlib; workers that only run trials never need it.
-    if name == "build_report":
-        from birl.experiments.table61 import build_report
+#: Names loaded on first use, by module: the report imports matplotlib, which workers that
+#: only run trials never need; the driving experiments load pandas-heavy domain code.
+_LAZY = {
+    "build_report": "table61",
+    "DrivingBIRLConfig": "driving",
+    "BIRLFit": "driving",
+    "fit_birl": "driving",
+    "CarFollowingFit": "carfollowing",
+    "CarFollowingResult": "carfollowing",
+    "fit_carfollowing": "carfollowing",
+    "run_carfollowing": "carfollowing",
+    "evaluate_carfollowing": "carfollowing",
+    "crossvalidate_carfollowing": "carfollowing",
+    "run_highway_demo": "highway",
+    "fit_scenario": "highway",
+    "evaluate_scenario": "highway",
+}
 
-        return build_report
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f"birl.experiments.{_LAZY[name]}"), name)
     raise AttributeError(f"module 'birl.experiments' has no attribute {name!r}")

@@ -414,6 +414,13 @@ def simulate_i80(
         )
 
 
+_SMOOTH_HELP = (
+    "smooth speeds and accelerations (--smooth) or read them as they are (--no-smooth); "
+    "default: not for a file written by `birl simulate-i80` (SUMO's kinematics are exact), "
+    "yes for measured NGSIM (noisy positions)"
+)
+
+
 @ngsim_app.command("extract")
 def ngsim_extract(
     path: Path = typer.Argument(
@@ -425,35 +432,42 @@ def ngsim_extract(
     location: str = typer.Option(
         None, metavar="NAME", help="CSV export: keep this location, e.g. 'i-80'"
     ),
+    smooth: bool | None = typer.Option(None, "--smooth/--no-smooth", help=_SMOOTH_HELP),
 ):
     """Extract A–B–C on-ramp merge scenarios (and the risk-prone verdicts) from NGSIM data."""
-    from birl.domains.highway_extract import extract_abc
-    from birl.domains.ngsim import read_ngsim
+    from birl.domains.highway_extract import read_scenarios
 
     if fmt not in ("parquet", "csv"):
         raise UsageError(f"--format must be 'parquet' or 'csv'; got {fmt!r}")
     _check_input_file(path)
     _check_output_folder(out)
     try:
-        frame = read_ngsim(path, strict=strict, location=location)
+        scen = read_scenarios(path, smooth=smooth, strict=strict, location=location)
     except (EOFError, OSError, zlib.error, ValueError) as err:  # truncated, damaged, malformed
         raise _read_error(path, err) from err
-    scen = extract_abc(frame)
     paths = scen.to_parquet(out) if fmt == "parquet" else scen.to_csv(out)
     n_all, n_risk = len(scen.scenarios), len(scen.risk_prone.scenarios)
+    smoothed = "smoothed" if scen.scenarios.attrs["smoothed"][path.name] else "not smoothed"
     print(
-        f"{n_all} merge scenarios, {n_risk} risk-prone; wrote {', '.join(map(str, paths.values()))}"
+        f"{n_all} merge scenarios, {n_risk} risk-prone ({smoothed}); "
+        f"wrote {', '.join(map(str, paths.values()))}"
     )
 
 
 @highway_app.command("fit")
 def highway_fit(
-    path: Path = typer.Option(
-        None, metavar="FILE", help="NGSIM file (default: the shipped simulated I-80 file)"
+    path: list[Path] = typer.Option(
+        None,
+        metavar="FILE",
+        help="NGSIM file or a folder of them; repeat to pool several (default: the shipped "
+        "simulated I-80 file)",
     ),
     out: Path = typer.Option(Path("runs/highway"), metavar="FOLDER", help="output folder"),
-    max_scenarios: int = typer.Option(3, min=1, metavar="N", help="risk-prone scenarios to fit"),
-    seed: int = typer.Option(0, metavar="SEED", help="transition estimate and chain seed"),
+    folds: int = typer.Option(5, min=2, metavar="K", help="folds of scenarios"),
+    max_scenarios: int = typer.Option(
+        None, min=2, metavar="N", help="use only the N longest risk-prone scenarios"
+    ),
+    seed: int = typer.Option(0, metavar="SEED", help="fold, transition, chain and IDM seed"),
     samples: int = typer.Option(
         1000,
         min=4,
@@ -465,35 +479,65 @@ def highway_fit(
         None, min=4, metavar="N", help="cap on the iterations per chain (default 4 × --samples)"
     ),
     warmup: int = typer.Option(200, min=0, metavar="N", help="warm-up iterations per chain"),
+    chains: int = typer.Option(4, min=2, metavar="N", help="PolicyWalk chains per fold"),
+    smooth: bool | None = typer.Option(None, "--smooth/--no-smooth", help=_SMOOTH_HELP),
     progress: bool = typer.Option(True, help="show a progress bar while sampling"),
 ):
-    """Learn A's reward per risk-prone merge scenario; compare with constant speed/IDM/BC."""
-    from birl.experiments.highway import run_highway_demo
+    """Learn A's reward out of sample: K folds of risk-prone merge scenarios, one BIRL
+    posterior per fold from its training scenarios, every method (BIRL, IDM, behaviour
+    cloning, constant speed) scored on the held-out scenarios; CSVs, figures, index.html."""
+    from birl.experiments.driving import DrivingBIRLConfig, thinning_for
+    from birl.experiments.highway import crossvalidate_highway
+    from birl.experiments.highway_report import write_highway_report
 
-    if path is not None:
-        _check_input_file(path)
+    paths = list(path or [])
+    for p in paths:
+        if not p.exists():
+            raise UsageError(f"--path {p}: no such file or folder")
+    if not paths:
+        from birl.domains.highway import shipped_simulation
+
+        shipped = shipped_simulation()
+        if shipped is None:
+            raise UsageError("no shipped simulated I-80 file; pass --path FILE")
+        paths = [shipped]
     _check_output_folder(out)
     with _flags(
         max_scenarios="--max-scenarios",
-        data="--path",
+        folds="--folds",
         num_samples="--samples",
         max_samples="--max-samples",
         num_warmup="--warmup",
+        num_chains="--chains",
     ):
-        result = run_highway_demo(
-            out,
-            data=path,
-            max_scenarios=max_scenarios,
-            seed=seed,
-            num_samples=samples,
-            max_samples=max_samples,
+        birl = DrivingBIRLConfig(
             num_warmup=warmup,
+            num_samples=samples,
+            max_samples=4 * samples if max_samples is None else max_samples,
+            num_chains=chains,
+            thinning=thinning_for(samples),
+            predictive_draws=20,
             progress=progress,
         )
-    print(result["summary"])
-    for table in result["tables"][:1]:
-        print(table.to_string())
-    print(f"figures and tables written to {out}")
+        try:
+            result = crossvalidate_highway(
+                paths, folds=folds, seed=seed, birl=birl, max_scenarios=max_scenarios,
+                smooth=smooth,
+            )  # fmt: skip
+        except (EOFError, OSError, zlib.error) as err:
+            raise InputError(str(err)) from err
+    page = write_highway_report(out, result)
+    cols = ["method", "scenarios", "mean_rmse_y_ft", "median_rmse_y_ft", "mean_rmse_y_m",
+            "collisions", "closer_than_idm", "wilcoxon_p_vs_idm"]  # fmt: skip
+    print(result.notes)
+    print(result.summary[cols].to_string(index=False, float_format=lambda x: f"{x:.3g}"))
+    c = result.convergence
+    verdict = "converged" if c["converged"] else "NOT CONVERGED"
+    print(
+        f"BIRL chains {verdict}: worst R-hat {c['rhat_max']:.3f}, least bulk ESS "
+        f"{c['ess_bulk_min']:.0f} ({c['detail']})"
+    )
+    print(f"metrics.csv, summary.csv, folds.csv, figures and {Path(page).name} written to {out}")
 
 
 _PAIRS_HELP = (

@@ -384,3 +384,84 @@ def test_highway_figures(tmp_path, rng):
         hf.a_position_figure(t, t, {"BIRL": t[:3]})
     with pytest.raises(ValueError, match="needs 625"):
         hf.reward_grid_figure(r[:10], shape=(25, 25), row_label="r", col_label="c")
+
+
+# --------------------------------------------------------------------------- out of sample
+
+
+def test_scenario_folds():
+    from birl.experiments.highway import scenario_folds
+
+    f = scenario_folds([5, 1, 9, 3, 7], 2, seed=0)
+    assert sorted(f) == [1, 3, 5, 7, 9] and sorted(np.bincount(list(f.values()))) == [2, 3]
+    assert f == scenario_folds([9, 7, 5, 3, 1], 2, seed=0)  # the order given does not matter
+    with pytest.raises(ValueError, match=r"folds must be in \[2, 2\]"):
+        scenario_folds([1, 2], 3, seed=0)
+
+
+@pytest.mark.slow
+def test_crossvalidation_fits_nothing_on_held_out_scenarios(monkeypatch, tmp_path):
+    """Every scenario is scored once, by a fold whose bins, reward, IDM and behaviour cloning
+    saw none of its frames; the report has its tables, figures and index."""
+    import birl.experiments.highway as hw
+    from birl.experiments.highway_report import write_highway_report
+
+    abc = extract_abc(synthetic_merges(6, np.random.default_rng(5), risk_prone_fraction=1.0))
+    ids = set(abc.risk_prone.scenarios["scenario_id"])
+    assert len(ids) == 6
+    seen = dict(model=[], idm=[], demos=[], bc=[])
+    build, idm, fit, bc = hw.build_highway_model, hw.calibrate_idm, hw.fit_birl, hw.BehaviourCloning
+
+    def spy_build(traj, **kw):
+        seen["model"].append(set(traj["scenario_id"]))
+        return build(traj, **kw)
+
+    def spy_idm(episodes, **kw):
+        seen["idm"].append({int(e.id) for e in episodes})
+        return idm(episodes, **kw)
+
+    def spy_fit(problem, demos, key, **kw):
+        seen["demos"].append(demos)
+        return fit(problem, demos, key, **kw)
+
+    class SpyBC:
+        @staticmethod
+        def fit(states, actions, **kw):
+            seen["bc"].append(np.asarray(states))
+            return bc.fit(states, actions, **kw)
+
+    for name, spy in dict(build_highway_model=spy_build, calibrate_idm=spy_idm,
+                          fit_birl=spy_fit, BehaviourCloning=SpyBC).items():  # fmt: skip
+        monkeypatch.setattr(hw, name, spy)
+    tiny = DrivingBIRLConfig(num_warmup=5, num_samples=8, max_samples=8, thinning=2,
+                             num_chains=2, predictive_draws=2, progress=False)  # fmt: skip
+    cfg = small_config()
+    res = hw.crossvalidate_highway(abc, folds=3, seed=1, birl=tiny, config=cfg)
+    m = res.metrics
+    assert list(m.columns[:2]) == ["scenario", "method"]
+    assert set(m["method"]) == {*BIRL_METHODS.values(), "constant speed", "IDM",
+                                "behaviour cloning"}  # fmt: skip
+    per = m.groupby("scenario")["fold"].agg(["nunique", "first", "size"])
+    assert set(per.index) == ids and (per["nunique"] == 1).all() and (per["size"] == 6).all()
+    arrays = {s: scenario_arrays(abc.risk_prone.trajectories.loc[
+        abc.risk_prone.trajectories["t"].between(-15, 15)], s) for s in ids}  # fmt: skip
+    for k in range(3):
+        test = set(per.index[per["first"] == k])
+        train = ids - test
+        assert test and seen["model"][k] == train and seen["idm"][k] == train
+        expected = hw.pooled_demonstrations([arrays[s] for s in sorted(train)], hold=cfg.hold,
+                                            binning=cfg.binning)  # fmt: skip
+        np.testing.assert_array_equal(seen["demos"][k].states, expected.states)
+        np.testing.assert_array_equal(seen["demos"][k].actions, expected.actions)
+        np.testing.assert_array_equal(seen["bc"][k], expected.states)
+    assert len(res.fits) == 3 and len(res.folds) == 3
+    assert {"rhat_max", "ess_bulk_min", "converged", "idm_T"} <= set(res.folds.columns)
+    assert res.convergence["converged"] is False  # 8 iterations cannot converge
+    s = res.summary.set_index("method")
+    assert s.loc["IDM", "scenarios"] == 6 and np.isnan(s.loc["IDM", "wilcoxon_p_vs_idm"])
+    np.testing.assert_allclose(m["rmse_y_m"], m["rmse_y_ft"] * 0.3048)
+    page = write_highway_report(tmp_path / "r", res)
+    for name in ("metrics", "summary", "folds", "scenarios", "expectation"):
+        assert (tmp_path / "r" / f"{name}.csv").exists()
+    assert page.name == "index.html" and "NOT" in page.read_text()
+    assert (tmp_path / "r" / "reward_map.png").exists()

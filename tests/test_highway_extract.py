@@ -173,3 +173,41 @@ def test_risk_rule_variants_and_errors():
         risk_verdict(t, np.zeros(30), t, t, RiskRule())
     with pytest.raises(ValueError, match=r"trajectory frame lacks columns \['lane_id'\]"):
         extract_abc(scene(0.0).drop(columns="lane_id"))
+
+
+def test_smoothing_rule_and_pooled_files(tmp_path, capsys):
+    """A simulated file (global_x = offset + local_y) is read as it is, a measured one is
+    smoothed; several files pool their scenarios with their source; mixing needs a choice."""
+    from birl.cli import main
+    from birl.domains.highway_extract import is_simulated, read_scenarios, smoothing_default
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    sim = scene(4.0).assign(global_x=lambda d: 6_042_000.0 + d["local_y"])
+    p_sim = write_ngsim(sim.sort_values(["frame_id", "vehicle_id"]), tmp_path / "a" / "sim.txt")
+    p_sim2 = write_ngsim(sim.sort_values(["frame_id", "vehicle_id"]), tmp_path / "a" / "s2.txt")
+    p_real = write_ngsim(
+        scene(-2.0).sort_values(["frame_id", "vehicle_id"]), tmp_path / "b" / "r.txt"
+    )
+    raw_sim, raw_real = read_ngsim(p_sim, smooth=False), read_ngsim(p_real, smooth=False)
+    assert is_simulated(raw_sim) and not is_simulated(raw_real)
+    assert smoothing_default(raw_sim) is False and smoothing_default(raw_real) is True
+    assert smoothing_default(raw_sim, True) is True
+    one = read_scenarios(p_sim)
+    assert one.scenarios.attrs["smoothed"] == {"sim.txt": False}
+    assert "A_v_vel_smooth" not in one.trajectories
+    assert "A_v_vel_smooth" in read_scenarios(p_real).trajectories
+    pooled = read_scenarios(tmp_path / "a")  # a folder: its files in name order
+    assert pooled.scenarios["scenario_id"].tolist() == [0, 1]
+    assert pooled.scenarios["source"].tolist() == ["s2.txt", "sim.txt"]
+    assert pooled.scenarios["source_scenario_id"].tolist() == [0, 0]
+    assert sorted(pooled.trajectories["scenario_id"].unique()) == [0, 1]
+    with pytest.raises(ValueError, match="cannot pool smoothed and unsmoothed"):
+        read_scenarios([p_sim, p_real])
+    both = read_scenarios([p_sim2, p_real], smooth=True)
+    assert both.scenarios["source"].tolist() == ["s2.txt", "r.txt"]
+    with pytest.raises(ValueError, match="holds no NGSIM file"):
+        read_scenarios(tmp_path)
+    for flag, word in ((), "(not smoothed)"), (("--smooth",), "(smoothed)"):
+        main(["ngsim", "extract", str(p_sim), "--out", str(tmp_path / "x"), *flag])
+        assert word in capsys.readouterr().out

@@ -209,7 +209,7 @@ def scenario_arrays(traj: pd.DataFrame, scenario_id=None, *,
     ``scenario_id`` selects it from all the trajectories (else ``traj`` must hold one);
     ``window_s = (lo, hi)`` keeps the frames with ``lo ≤ t ≤ hi`` (s from B's merge).
     Keys: ``frame_id``, ``t``, ``y_A``, ``v_A``, ``a_A``, ``y_B``, ``v_B``, ``len_B``,
-    ``lane_B``, ``y_C``, ``v_C``, ``len_C`` and the four state variables.
+    ``lane_B``, ``y_C``, ``v_C``, ``len_C``, ``lane_C``, ``lane_A`` and the four state variables.
     """
     if scenario_id is not None:
         traj = traj.loc[traj["scenario_id"] == scenario_id]
@@ -230,7 +230,8 @@ def scenario_arrays(traj: pd.DataFrame, scenario_id=None, *,
     out = dict(frame_id=traj["frame_id"].to_numpy(), t=col("t"), y_A=col("A_local_y"),
                v_A=col(f"A_{speed}"), a_A=col(f"A_{accel}"), y_B=col("B_local_y"),
                v_B=col(f"B_{speed}"), len_B=col("B_v_length"), lane_B=col("B_lane_id"),
-               y_C=col("C_local_y"), v_C=col(f"C_{speed}"), len_C=col("C_v_length"))  # fmt: skip
+               y_C=col("C_local_y"), v_C=col(f"C_{speed}"), len_C=col("C_v_length"),
+               lane_C=col("C_lane_id"), lane_A=col("A_lane_id"))  # fmt: skip
     out |= {v: col(v) for v in HIGHWAY_BINNING.names}
     return out
 

@@ -22,6 +22,18 @@ such as :func:`birl.domains.ngsim.read_ngsim` returns (ft, ft/s, 10 Hz):
 
 Trajectories are keyed on ``(location, session, vehicle_id)`` when those columns exist (CSV
 input), so ids repeated across locations and recording periods never meet.
+
+**Smoothing rule** (:func:`smoothing_default`, the one rule of ``birl ngsim extract``,
+``birl highway fit``, the demo and notebook 03): a file written by ``birl simulate-i80`` is read
+as it is, since SUMO's kinematics are exact and the ~4 s acceleration smoother would spread the
+braking after a cut-in back into the window before it; measured NGSIM is smoothed
+(:func:`~birl.domains.ngsim.smooth_kinematics`), since differentiating noisy positions
+amplifies the noise. ``smooth=True``/``False`` overrides the default. A simulated file is
+recognised by the simulator's signature: ``global_x − local_y`` is one constant on every row
+(the simulator's fixed offset; real State Plane coordinates never satisfy it).
+
+Several files (:func:`read_scenarios`) pool their scenarios, numbered ``0..`` across files in
+the order given, each with its ``source`` (the file name) and ``source_scenario_id``.
 """
 
 from __future__ import annotations
@@ -42,7 +54,11 @@ __all__ = [
     "RiskRule",
     "extract_abc",
     "find_mergers",
+    "is_simulated",
+    "pool_scenarios",
+    "read_scenarios",
     "risk_verdict",
+    "smoothing_default",
 ]
 
 ROLE_ATTRIBUTES = (
@@ -361,3 +377,96 @@ def _neighbours(df, mergers, sk, merge_lane) -> tuple[pd.DataFrame, pd.DataFrame
     rejected = out.loc[bad, [*key, "ref_frame"]].assign(reason=reason[bad.to_numpy()])
     ok = out.loc[~bad].astype({"a_id": np.int64, "c_id": np.int64})
     return ok.reset_index(drop=True), rejected.reset_index(drop=True)
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def is_simulated(df: pd.DataFrame) -> bool:
+    """Whether ``df`` was written by ``birl simulate-i80``: ``global_x − local_y`` constant.
+
+    >>> df = pd.DataFrame(dict(local_y=[0.0, 3.5, 9.0], global_x=[6042000.0, 6042003.5, 6042009.0]))
+    >>> is_simulated(df), is_simulated(df.assign(global_x=[1.0, 5.0, 2.0]))
+    (True, False)
+    """
+    if not {"global_x", "local_y"} <= set(df.columns) or len(df) == 0:
+        return False
+    d = df["global_x"].to_numpy(float) - df["local_y"].to_numpy(float)
+    return bool(np.ptp(d) < 0.05)  # the text format keeps 2 decimals
+
+
+def smoothing_default(df: pd.DataFrame, smooth: bool | None = None) -> bool:
+    """The smoothing rule (module docstring): ``smooth`` if given, else not for a simulated file
+    and yes for measured NGSIM."""
+    return (not is_simulated(df)) if smooth is None else bool(smooth)
+
+
+def pool_scenarios(parts, sources) -> ABCScenarios:
+    """Scenarios of several files as one :class:`ABCScenarios` (ids ``0..`` in order).
+
+    ``parts`` are the files' :class:`ABCScenarios`, ``sources`` their names; the pooled
+    ``scenarios`` and ``trajectories`` gain ``source`` and ``source_scenario_id``.
+    """
+    parts, sources = list(parts), [str(s) for s in sources]
+    if not parts or len(parts) != len(sources):
+        raise ValueError(f"need one source name per part; got {len(parts)} parts, {len(sources)}")
+    kinds = {bool(set(_SMOOTH) & {c[2:] for c in p.trajectories.columns}) for p in parts}
+    if len(kinds) > 1:
+        raise ValueError(
+            "cannot pool smoothed and unsmoothed files (their speed columns differ); pass "
+            "smooth=True or smooth=False (--smooth / --no-smooth) to read them all alike"
+        )
+    scen, traj, rej, offset = [], [], [], 0
+    for part, src in zip(parts, sources):
+        ids = part.scenarios["scenario_id"].to_numpy(int)
+        new = {int(i): offset + k for k, i in enumerate(ids)}
+        sc = part.scenarios.assign(source=src, source_scenario_id=ids)
+        sc["scenario_id"] = [new[int(i)] for i in ids]
+        tr = part.trajectories.assign(source=src)
+        tr["source_scenario_id"] = tr["scenario_id"].to_numpy(int)
+        tr["scenario_id"] = tr["source_scenario_id"].map(new).to_numpy(int)
+        scen.append(sc)
+        traj.append(tr)
+        rej.append(part.rejected.assign(source=src))
+        offset += len(ids)
+    out_s = pd.concat(scen, ignore_index=True)
+    out_t = pd.concat(traj, ignore_index=True)
+    out_s.attrs.update(parts[0].scenarios.attrs, sources=sources)
+    out_t.attrs.update(parts[0].trajectories.attrs)
+    return ABCScenarios(out_s, out_t, pd.concat(rej, ignore_index=True), parts[0].rule)
+
+
+def read_scenarios(paths, *, smooth: bool | None = None, rule: RiskRule | None = None,
+                   strict: bool = True, location: str | None = None) -> ABCScenarios:  # fmt: skip
+    """Read NGSIM files (or every ``*.txt[.gz]``/``*.csv[.gz]`` of a folder) and pool their
+    A–B–C scenarios; each file smoothed by :func:`smoothing_default` unless ``smooth`` says.
+
+    ``scenarios.attrs["smoothed"]`` maps each file name to whether it was smoothed.
+    """
+    from birl.domains.ngsim import read_ngsim, smooth_kinematics
+
+    files = []
+    for p in [paths] if isinstance(paths, str | Path) else list(paths):
+        p = Path(p)
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.name.endswith(_NGSIM_SUFFIXES))
+            if not found:
+                raise ValueError(f"folder {p} holds no NGSIM file (*{', *'.join(_NGSIM_SUFFIXES)})")
+            files += found
+        else:
+            files.append(p)
+    if not files:
+        raise ValueError("no NGSIM file given")
+    parts, smoothed = [], {}
+    for f in files:
+        df = read_ngsim(f, smooth=False, strict=strict, location=location)
+        smoothed[f.name] = smoothing_default(df, smooth)
+        if smoothed[f.name]:
+            df = smooth_kinematics(df)
+        parts.append(extract_abc(df, rule=rule))
+    out = pool_scenarios(parts, [f.name for f in files])
+    out.scenarios.attrs["smoothed"] = smoothed
+    return out
+
+
+_NGSIM_SUFFIXES = (".txt", ".txt.gz", ".csv", ".csv.gz")

@@ -237,13 +237,14 @@ def test_carfollowing_report(browser, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    raises=AssertionError,
-    strict=True,
-    reason="birl highway fit writes its figures and CSVs but no index.html yet; drop this mark "
-    "once it writes its report through birl.reports.write_html_report",
-)
 def test_highway_report(browser, tmp_path):
     out = tmp_path / "hw"
-    _cli("highway", "fit", "--max-scenarios", "1", "--out", str(out))
-    check_report(open_report(browser, out / "index.html"), banner=True)
+    _cli("highway", "fit", "--folds", "2", "--max-scenarios", "6", "--samples", "20",
+         "--warmup", "10", "--no-progress", "--out", str(out))  # fmt: skip
+    found = check_report(
+        open_report(browser, out / "index.html"), banner=True, min_tables=4, min_images=4
+    )
+    assert found["banner"]["cls"] == "banner bad"  # 80 iterations per chain cannot converge
+    assert {"metrics.csv", "summary.csv", "folds.csv"} <= set(found["links"])
+    headers = {h for t in found["tables"] for h in t["headers"]}
+    assert {"scenario", "method", "Wilcoxon p vs IDM"} <= headers

@@ -455,7 +455,7 @@ def test_crossvalidation_fits_nothing_on_held_out_scenarios(monkeypatch, tmp_pat
         np.testing.assert_array_equal(seen["demos"][k].actions, expected.actions)
         np.testing.assert_array_equal(seen["bc"][k], expected.states)
     assert len(res.fits) == 3 and len(res.folds) == 3
-    assert {"rhat_max", "ess_bulk_min", "converged", "idm_T"} <= set(res.folds.columns)
+    assert {"rhat_max", "ess_bulk_min", "converged", "idm_headway_s"} <= set(res.folds.columns)
     assert res.convergence["converged"] is False  # 8 iterations cannot converge
     s = res.summary.set_index("method")
     assert s.loc["IDM", "scenarios"] == 6 and np.isnan(s.loc["IDM", "wilcoxon_p_vs_idm"])

@@ -418,6 +418,8 @@ class HighwayCVResult:
     notes: str = ""
 
 
+_IDM_COLUMNS = (("v0", "v0"), ("T", "headway_s"), ("s0", "jam_gap_ft"), ("a", "accel"),
+                ("b", "decel"))  # fmt: skip
 IDM_TRAIN = "IDM"
 """Method name of the IDM calibrated on the training scenarios."""
 
@@ -500,8 +502,8 @@ def crossvalidate_highway(data, *, folds: int = 5, seed: int = 0,
                          rhat_max=c["rhat_max"], ess_bulk_min=c["ess_bulk_min"],
                          iterations_per_chain=c["num_samples"], chains=c["num_chains"],
                          acceptance_rate=fit.acceptance_rate, solver_calls=fit.solver_calls,
-                         wall_s=fit.wall_s, **{f"idm_{f}": float(getattr(idm.params, f))
-                                               for f in ("v0", "T", "s0", "a", "b")},
+                         wall_s=fit.wall_s,
+                         **{f"idm_{n}": float(getattr(idm.params, f)) for f, n in _IDM_COLUMNS},
                          idm_rmse_gap_ft=idm.rmse_gap,
                          test_ids=" ".join(map(str, test))))  # fmt: skip
         fits.append(fit)

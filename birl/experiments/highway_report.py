@@ -51,8 +51,8 @@ def expectation_table(result) -> pd.DataFrame:
                          reward_zone=float(fit.reward_mean[z].mean()) if z.any() else np.nan,
                          reward_elsewhere=float(fit.reward_mean[o].mean()) if o.any() else np.nan,
                          p_zone_lower=float(np.mean(diff < 0)) if z.any() else np.nan,
-                         action_zone_ftps2=float(act[z].mean()) if z.any() else np.nan,
-                         action_elsewhere_ftps2=float(act[o].mean()) if o.any() else np.nan,
+                         action_zone=float(act[z].mean()) if z.any() else np.nan,
+                         action_elsewhere=float(act[o].mean()) if o.any() else np.nan,
                          converged=bool(fit.convergence["converged"])))  # fmt: skip
     return pd.DataFrame(rows)
 
@@ -210,12 +210,13 @@ def write_highway_report(
                         "(low reward, braking)."),
             TableBlock(expect, caption="Per fold, over the visited states: mean reward in the "
                        "yield zone and elsewhere, the posterior probability that the zone's "
-                       "is lower, and the mean learned action in and out of it.",
+                       "is lower, and the mean learned action (ft/s²) in and out of it.",
                        name="expectation"),
         ],
         "Folds and chains": [TableBlock(result.folds, caption="Per fold: scenarios trained on "
                              "and held out, demonstrations, the chains' worst R-hat and least "
-                             "bulk ESS, IDM's calibrated parameters (ft, s).", name="folds")],
+                             "bulk ESS, IDM's calibrated parameters (v0 in ft/s, headway in "
+                             "s, jam gap in ft, accelerations in ft/s²).", name="folds")],
         "Held-out scenarios": [*blocks, TableBlock(result.metrics, caption="Per held-out "
                                "scenario × method (the scenario's fold and source file).",
                                name="metrics")],

@@ -36,7 +36,7 @@ from birl.domains.highway import (  # noqa: E402
     shipped_simulation,
     synthetic_merges,
 )
-from birl.domains.highway_extract import extract_abc  # noqa: E402
+from birl.domains.highway_extract import extract_abc, smoothing_default  # noqa: E402
 from birl.domains.ngsim import read_ngsim, smooth_kinematics, write_ngsim  # noqa: E402
 from birl.experiments.driving import DrivingBIRLConfig, thinning_for  # noqa: E402
 from birl.experiments.highway import fit_scenario  # noqa: E402
@@ -87,10 +87,12 @@ def main() -> None:
     print(f"  scenarios: {len(res.scenarios)}, risk-prone: {int(res.scenarios.risk_prone.sum())}")
     sim = shipped_simulation()
     if sim is not None:
-        # read as run_highway_demo reads it: SUMO's kinematics are exact, no smoothing
+        # the package's smoothing rule: a simulated file is read as it is (exact kinematics)
         df, _ = _timed(
             f"read_ngsim({sim.name}, smooth=False)", lambda: read_ngsim(sim, smooth=False)
         )
+        if smoothing_default(df):
+            df = smooth_kinematics(df)
         res, _ = _timed(
             f"extract_abc (shipped, {len(df):,} rows)", lambda: extract_abc(df), len(df)
         )

@@ -461,7 +461,7 @@ def test_crossvalidation_fits_nothing_on_held_out_scenarios(monkeypatch, tmp_pat
     assert s.loc["IDM", "scenarios"] == 6 and np.isnan(s.loc["IDM", "wilcoxon_p_vs_idm"])
     np.testing.assert_allclose(m["rmse_y_m"], m["rmse_y_ft"] * 0.3048)
     page = write_highway_report(tmp_path / "r", res)
-    for name in ("metrics", "summary", "folds", "scenarios", "expectation"):
+    for name in ("metrics", "summary", "folds", "scenarios", "expectation", "posterior_states"):
         assert (tmp_path / "r" / f"{name}.csv").exists()
     assert page.name == "index.html" and "NOT" in page.read_text()
     assert (tmp_path / "r" / "reward_map.png").exists()

@@ -412,10 +412,15 @@ class HighwayCVResult:
     """All folds together: converged only if every fold did; worst R-hat, least ESS."""
     scenarios: pd.DataFrame
     """The pooled scenarios evaluated, with their fold."""
-    visited: list
-    """Per fold, (S,) bool: the states its training demonstrations visit."""
+    visits: list
+    """Per fold, (S,) int: the training demonstrations in each state."""
     binning: Binning = HIGHWAY_BINNING
     notes: str = ""
+
+    @property
+    def visited(self) -> list:
+        """Per fold, (S,) bool: the states its training demonstrations visit."""
+        return [v > 0 for v in self.visits]
 
 
 _IDM_COLUMNS = (("v0", "v0"), ("T", "headway_s"), ("s0", "jam_gap_ft"), ("a", "accel"),
@@ -477,7 +482,7 @@ def crossvalidate_highway(data, *, folds: int = 5, seed: int = 0,
     scen["fold"] = scen["scenario_id"].map(fold_of)
     source = dict(zip(scen["scenario_id"], scen.get("source", pd.Series("", index=scen.index))))
     keys = jax.random.split(jax.random.key(seed), int(folds))
-    fits, results, rows, frames, visited = [], [], [], [], []
+    fits, results, rows, frames, visits = [], [], [], [], []
     for k in range(int(folds)):
         train = sorted(s for s in ids if fold_of[s] != k)
         test = sorted(s for s in ids if fold_of[s] == k)
@@ -507,7 +512,7 @@ def crossvalidate_highway(data, *, folds: int = 5, seed: int = 0,
                          idm_rmse_gap_ft=idm.rmse_gap,
                          test_ids=" ".join(map(str, test))))  # fmt: skip
         fits.append(fit)
-        visited.append(np.bincount(demos.states.ravel(), minlength=model.binning.num_states) > 0)
+        visits.append(np.bincount(demos.states.ravel(), minlength=model.binning.num_states))
     metrics = pd.concat(frames, ignore_index=True).rename(columns={"scenario_id": "scenario"})
     metrics = metrics[
         ["scenario", "method", *[c for c in metrics if c not in ("scenario", "method")]]
@@ -529,5 +534,5 @@ def crossvalidate_highway(data, *, folds: int = 5, seed: int = 0,
         f"{abc.scenarios.attrs.get('smoothed', {})}"
     )
     return HighwayCVResult(metrics, summarise_merge_metrics(metrics, reference=IDM_TRAIN),
-                           fold_table, fits, results, conv, scen, visited,
+                           fold_table, fits, results, conv, scen, visits,
                            config.binning, notes)  # fmt: skip

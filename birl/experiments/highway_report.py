@@ -25,7 +25,13 @@ from matplotlib.figure import Figure
 
 from birl.domains.highway import HIGHWAY_BINNING
 
-__all__ = ["expectation_table", "write_highway_report", "yield_zone"]
+__all__ = [
+    "expectation_table",
+    "fold_diagnostics",
+    "state_table",
+    "write_highway_report",
+    "yield_zone",
+]
 
 _DPI = 100
 
@@ -54,6 +60,34 @@ def expectation_table(result) -> pd.DataFrame:
                          action_zone=float(act[z].mean()) if z.any() else np.nan,
                          action_elsewhere=float(act[o].mean()) if o.any() else np.nan,
                          converged=bool(fit.convergence["converged"])))  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def state_table(result) -> pd.DataFrame:
+    """One row per fold × state: posterior mean and sd, rank-normalised R-hat, bulk ESS and
+    the training demonstrations in the state (0: the prior alone informs it)."""
+    from birl.inference.convergence import ess_bulk, rank_normalised_rhat
+
+    parts = []
+    for k, (fit, visits) in enumerate(zip(result.fits, result.visits)):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rhat, ess = rank_normalised_rhat(fit.draws), ess_bulk(fit.draws)
+        parts.append(pd.DataFrame(dict(fold=k, state=np.arange(fit.reward_mean.size),
+                                       demonstrations=visits, mean=fit.reward_mean,
+                                       sd=fit.reward_std, r_hat=rhat, ess_bulk=ess)))  # fmt: skip
+    return pd.concat(parts, ignore_index=True)
+
+
+def fold_diagnostics(states: pd.DataFrame) -> pd.DataFrame:
+    """Per fold: median R-hat, and worst R-hat and least bulk ESS over the demonstrated
+    states (:func:`state_table`) beside those over all states."""
+    rows = []
+    for k, g in states.groupby("fold"):
+        v = g.loc[g["demonstrations"] > 0]
+        rows.append(dict(fold=k, rhat_median=float(g["r_hat"].median()),
+                         rhat_max_visited=float(v["r_hat"].max()),
+                         ess_bulk_min_visited=float(v["ess_bulk"].min()),
+                         visited_states=len(v)))  # fmt: skip
     return pd.DataFrame(rows)
 
 
@@ -154,8 +188,11 @@ def write_highway_report(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     expect = expectation_table(result)
-    tables = dict(metrics=result.metrics, summary=result.summary, folds=result.folds,
-                  scenarios=result.scenarios, expectation=expect)  # fmt: skip
+    states = state_table(result)
+    folds = result.folds.merge(fold_diagnostics(states), on="fold")
+    tables = dict(metrics=result.metrics, summary=result.summary, folds=folds,
+                  scenarios=result.scenarios, expectation=expect,
+                  posterior_states=states)  # fmt: skip
     for name, frame in tables.items():
         frame.to_csv(out / f"{name}.csv", index=False)
     conv = result.convergence
@@ -213,10 +250,12 @@ def write_highway_report(
                        "is lower, and the mean learned action (ft/s²) in and out of it.",
                        name="expectation"),
         ],
-        "Folds and chains": [TableBlock(result.folds, caption="Per fold: scenarios trained on "
+        "Folds and chains": [TableBlock(folds, caption="Per fold: scenarios trained on "
                              "and held out, demonstrations, the chains' worst R-hat and least "
-                             "bulk ESS, IDM's calibrated parameters (v0 in ft/s, headway in "
-                             "s, jam gap in ft, accelerations in ft/s²).", name="folds")],
+                             "bulk ESS over all 625 states and over the states the "
+                             "demonstrations visit, their median R-hat, IDM's calibrated "
+                             "parameters (v0 in ft/s, headway in s, jam gap in ft, "
+                             "accelerations in ft/s²).", name="folds")],
         "Held-out scenarios": [*blocks, TableBlock(result.metrics, caption="Per held-out "
                                "scenario × method (the scenario's fold and source file).",
                                name="metrics")],

@@ -22,21 +22,22 @@ uses the rank-1 identity for ``R̃ = R + ρ e_j``
 so a step scores only the model's other sites (the reward site's O(S²) log-density is left
 unused and XLA drops it) and updates ``u`` in O(S). ``u`` and the prior's log density are
 recomputed from the exact lattice coordinates every :data:`PRIOR_REFRESH` iterations.
+
+The pure kernel (:func:`policywalk_kernel`, :class:`PolicyWalkState`,
+:class:`PolicyWalkInfo`, dual averaging, the Gaussian prior's incremental terms) lives in
+:mod:`birl.inference.policywalk_core`; this module holds the NumPyro ``MCMCKernel`` over it
+and re-exports those names.
 """
 
 from __future__ import annotations
 
 import math
 from functools import partial
-from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import numpyro
-import numpyro.distributions as dist
-from jax import lax
-from numpyro.distributions import constraints
 from numpyro.infer.mcmc import MCMCKernel
 from numpyro.infer.util import compute_log_probs, log_density
 
@@ -57,267 +58,30 @@ __all__ = [
     "policywalk_step",
 ]
 
-#: Iterations between recomputations of ``u = P (R − μ)`` from the lattice (full-Gaussian prior).
-PRIOR_REFRESH = 1024
 
+from birl.inference.policywalk_core import (  # noqa: F401  (re-exported)
+    ALPHA_TARGET_ACCEPT,
+    PRIOR_REFRESH,
+    DualAveragingState,
+    GaussianPrior,
+    GaussianPriorState,
+    PolicyWalkInfo,
+    PolicyWalkState,
+    _bounds_from_site,
+    _box_span,
+    _check_divides,
+    _finish_warmup,
+    _gaussian_from_site,
+    _is_typed_key,
+    _maybe_refresh,
+    _refresh_gaussian,
+    _select,
+    dual_averaging,
+    gaussian_prior_delta,
+    policywalk_kernel,
+    policywalk_step,
+)
 
-class GaussianPriorState(NamedTuple):
-    """The incremental prior term of a full-Gaussian reward prior ``N(μ, K)`` (arrays only)."""
-
-    u: jax.Array
-    """(S,) — ``P (R − μ)`` with ``P = K⁻¹``, for the chain's current ``R``."""
-    log_prior: jax.Array
-    """() — ``log N(R; μ, K)``; ``lp`` of the state is this plus the other sites' terms."""
-
-
-class GaussianPrior(NamedTuple):
-    """Constants of a full-Gaussian reward prior, read from the model's ``"reward"`` site."""
-
-    loc: jax.Array
-    """(S,) — ``μ``."""
-    precision: jax.Array
-    """(S, S) — ``P = K⁻¹`` (computed in float64 from the site's Cholesky factor, then cast)."""
-    log_norm: jax.Array
-    """() — ``−½ log det(2π K)``, so ``log N(R) = log_norm − ½ (R − μ)ᵀ u``."""
-
-
-def gaussian_prior_delta(u, precision_jj, rho):
-    """``log N(R + ρ e_j; μ, K) − log N(R; μ, K) = −ρ u_j − ½ ρ² P_jj``.
-
-    Parameters
-    ----------
-    u : array ()
-        ``(P (R − μ))_j``, the ``j``-th entry of the cached ``u``.
-    precision_jj : array ()
-        ``P_jj``.
-    rho : array ()
-        The move ``ρ`` of ``R_j``.
-
-    Examples
-    --------
-    >>> round(float(gaussian_prior_delta(0.5, 2.0, 0.1)), 6)  # −0.05 − 0.01
-    -0.06
-    """
-    return -rho * u - 0.5 * rho**2 * precision_jj
-
-
-class DualAveragingState(NamedTuple):
-    """Nesterov dual averaging of ``log δ`` (Hoffman & Gelman 2014, Alg. 5), one per group."""
-
-    log_step: jax.Array
-    """(G,) — the step used now, ``log δ_t``."""
-    log_step_avg: jax.Array
-    """(G,) — the weighted average ``log δ̄_t``: the step frozen at the end of warm-up."""
-    h_avg: jax.Array
-    """(G,) — the running mean of ``target − acceptance``."""
-    count: jax.Array
-    """(G,) int32 — updates made."""
-    mu: jax.Array
-    """(G,) — the shrinkage point ``log(10 δ_0)``."""
-
-
-def dual_averaging(target: float, *, gamma: float = 0.05, t0: float = 10.0, kappa: float = 0.75):
-    """Dual-averaging step-size adaptation as pure ``(init, update, final)`` functions.
-
-    ``update(state, group, accept_prob)`` moves ``log δ`` of one group so that its mean
-    acceptance approaches ``target``; ``final(state)`` is the averaged ``δ̄`` used once
-    warm-up is over. The same shape as BlackJAX's ``dual_averaging_adaptation``.
-
-    >>> init, update, final = dual_averaging(0.3)
-    >>> st = init(jnp.array([0.1]))
-    >>> st = update(st, 0, 1.0)  # accepted: the step grows
-    >>> bool(st.log_step[0] > jnp.log(0.1))
-    True
-    """
-
-    def init(step):
-        log_step = jnp.log(jnp.asarray(step))
-        zeros = jnp.zeros_like(log_step)
-        return DualAveragingState(
-            log_step=log_step,
-            log_step_avg=log_step,
-            h_avg=zeros,
-            count=jnp.zeros(log_step.shape, jnp.int32),
-            mu=jnp.log(10.0) + log_step,
-        )
-
-    def update(state, group, accept_prob):
-        t = (state.count[group] + 1).astype(state.h_avg.dtype)
-        eta = 1.0 / (t + t0)
-        h = (1.0 - eta) * state.h_avg[group] + eta * (target - accept_prob)
-        log_step = state.mu[group] - jnp.sqrt(t) / gamma * h
-        w = t ** (-kappa)
-        avg = w * log_step + (1.0 - w) * state.log_step_avg[group]
-        return DualAveragingState(
-            log_step=state.log_step.at[group].set(log_step),
-            log_step_avg=state.log_step_avg.at[group].set(avg),
-            h_avg=state.h_avg.at[group].set(h),
-            count=state.count.at[group].add(1),
-            mu=state.mu,
-        )
-
-    def final(state):
-        return jnp.exp(state.log_step_avg)
-
-    return init, update, final
-
-
-class PolicyWalkInfo(NamedTuple):
-    """What one PolicyWalk iteration did (ArviZ-style names; arrays only)."""
-
-    accept_prob: jax.Array
-    """() — MH acceptance probability of the reward proposal (0 outside the box)."""
-    is_accepted: jax.Array
-    """() bool — whether the reward proposal was accepted."""
-    solver_called: jax.Array
-    """() bool — the proposal made the cached policy stale (a re-solve)."""
-    num_switches: jax.Array
-    """() int32 — policy switches made by this iteration's re-solve."""
-    alpha_accept_prob: jax.Array
-    """() — acceptance probability of the ``log α`` move (0 when ``α`` is fixed)."""
-
-
-class PolicyWalkState(NamedTuple):
-    """State of a PolicyWalk chain (arrays only; the run's constants travel with it)."""
-
-    i: jax.Array
-    """() int32 — iteration number."""
-    z: dict
-    """``{"reward": R}`` (and ``"alpha"`` when ``α`` has a hyperprior) — the current sample."""
-    lattice: jax.Array
-    """(S,) int32 — lattice coordinates, ``R = steps ⊙ lattice`` once warm-up is over."""
-    steps: jax.Array
-    """(S,) — the lattice step ``δ_s`` of every state (all equal unless adapted per state)."""
-    solver_state: Any
-    """The solver's cached policy and values (see the solver's ``*PolicyState``)."""
-    lp: jax.Array
-    """() — log density ``log p(R, α) + log p(D | R, α)`` of the current sample."""
-    num_solver_calls: jax.Array
-    """() int32 — re-solves since the chain started (cumulative)."""
-    rng_key: jax.Array
-    """The chain's PRNG key."""
-    info: PolicyWalkInfo
-    """What the last iteration did."""
-    num_warmup: jax.Array
-    """() int32 — warm-up iterations: the steps adapt while ``i < num_warmup``."""
-    lower: jax.Array
-    """() — lower end of the prior's box (``-inf`` for a real support)."""
-    upper: jax.Array
-    """() — upper end of the prior's box."""
-    max_step: jax.Array
-    """() — the largest step the adaptation may choose."""
-    adaptation: DualAveragingState | None
-    """The step-size adaptation (``None`` when the step is fixed)."""
-    alpha_step: jax.Array
-    """() — sd of the Gaussian random walk on ``log α``."""
-    alpha_adaptation: DualAveragingState | None
-    """Adaptation of ``alpha_step`` (``None`` when ``α`` is fixed or not adapted)."""
-    prior: GaussianPriorState | None = None
-    """The incremental prior term for a full-Gaussian prior; ``None`` for a factorised one."""
-    gaussian: GaussianPrior | None = None
-    """The full-Gaussian prior's constants (data of the chain, not of the compiled step)."""
-
-    # numpyro reads extra fields as attributes of the state.
-    @property
-    def accept_prob(self):
-        return self.info.accept_prob
-
-    @property
-    def is_accepted(self):
-        return self.info.is_accepted
-
-    @property
-    def solver_called(self):
-        return self.info.solver_called
-
-    @property
-    def num_switches(self):
-        return self.info.num_switches
-
-    @property
-    def alpha_accept_prob(self):
-        return self.info.alpha_accept_prob
-
-    @property
-    def step_size(self):
-        """() — the mean lattice step over states (the step itself when it is global)."""
-        return jnp.mean(self.steps, axis=-1)
-
-
-def _is_typed_key(key) -> bool:
-    return jnp.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key)
-
-
-def _bounds_from_site(fn):
-    """``(lower, upper)`` of the reward site's support as floats (``±inf`` for ``real``)."""
-    support = fn.support
-    while isinstance(support, constraints.independent):
-        support = support.base_constraint
-    if support is constraints.real:
-        return -math.inf, math.inf
-    lower = getattr(support, "lower_bound", None)
-    upper = getattr(support, "upper_bound", None)
-    if lower is None or upper is None:
-        raise ValueError(
-            f"PolicyWalk needs a reward prior with a box or real support; got {support}"
-        )
-    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
-    if lower.size > 1 and (np.ptp(lower) > 0 or np.ptp(upper) > 0):
-        raise ValueError("PolicyWalk needs the same bounds in every state")
-    return float(lower.ravel()[0]), float(upper.ravel()[0])
-
-
-def _check_divides(step: float, lower: float, upper: float):
-    if not math.isfinite(lower):
-        return
-    lo, hi = lower / step, upper / step
-    if abs(lo - round(lo)) > 1e-6 or abs(hi - round(hi)) > 1e-6:
-        raise ValueError(
-            f"step_size {step} does not divide the prior box [{lower:g}, {upper:g}]: the bounds "
-            f"are {lo:.4g} and {hi:.4g} steps from 0; expected whole numbers (e.g. step_size "
-            f"{upper / max(1, math.ceil(hi)):g})"
-        )
-
-
-def _box_span(lower: float, upper: float) -> float:
-    """The length whose divisors are the valid steps of an adapted lattice on the box."""
-    if not math.isfinite(lower):
-        return math.inf
-    if lower == -upper or lower == 0.0 or upper == 0.0:
-        return max(abs(lower), abs(upper))
-    raise ValueError(
-        f"step-size adaptation needs a prior box symmetric about 0 or with one end at 0, so "
-        f"that every adapted step divides it; got [{lower:g}, {upper:g}]. Pass "
-        f"adapt_step_size=False with a step_size that divides the box"
-    )
-
-
-def _gaussian_from_site(fn, num_states: int, dtype) -> GaussianPrior | None:
-    """The constants of a ``MultivariateNormal`` reward site; ``None`` for any other prior."""
-    if not isinstance(fn, dist.MultivariateNormal) or fn.batch_shape != ():
-        return None
-    chol = np.asarray(fn.scale_tril, dtype=np.float64)
-    loc = np.broadcast_to(np.asarray(fn.loc, dtype=np.float64), (num_states,))
-    li = np.linalg.inv(chol)
-    precision = li.T @ li
-    precision = 0.5 * (precision + precision.T)
-    log_norm = -np.sum(np.log(np.abs(np.diag(chol)))) - 0.5 * num_states * math.log(2 * math.pi)
-    return GaussianPrior(
-        loc=jnp.asarray(loc, dtype),
-        precision=jnp.asarray(precision, dtype),
-        log_norm=jnp.asarray(log_norm, dtype),
-    )
-
-
-def _refresh_gaussian(gauss: GaussianPrior, reward) -> GaussianPriorState:
-    """``u = P (R − μ)`` and ``log N(R)`` from scratch (O(S²))."""
-    x = reward - gauss.loc
-    u = gauss.precision @ x
-    return GaussianPriorState(u=u, log_prior=gauss.log_norm - 0.5 * jnp.dot(x, u))
-
-
-#: Target acceptance rate of the ``log α`` random walk (one dimension: Roberts et al. 1997).
-ALPHA_TARGET_ACCEPT = 0.44
 ADAPT_MODES = (True, False, "global", "per_state")
 
 
@@ -676,272 +440,6 @@ class PolicyWalk(MCMCKernel):
         if jnp.ndim(state.i) > 0:  # chain_method="vectorized": a leading chain axis
             return jax.vmap(step)(state)
         return step(state)
-
-
-def policywalk_step(state: PolicyWalkState, **kwargs) -> PolicyWalkState:
-    """One PolicyWalk iteration on a state that carries its key (what numpyro drives).
-
-    Splits ``state.rng_key``, runs :func:`policywalk_kernel` and stores its info in the
-    state. Keyword arguments as :func:`policywalk_kernel`.
-    """
-    key, step_key = jax.random.split(state.rng_key)
-    new, info = policywalk_kernel(step_key, state, **kwargs)
-    return new._replace(rng_key=key, info=info)
-
-
-def policywalk_kernel(
-    rng_key,
-    state: PolicyWalkState,
-    *,
-    problem,
-    solver,
-    log_density_fn,
-    per_state: bool = False,
-    target_accept_prob: float = 0.3,
-    redraw_prob: float = 0.0,
-    shift_move: bool = True,
-) -> tuple[PolicyWalkState, PolicyWalkInfo]:
-    """One PolicyWalk iteration, ``(rng_key, state) -> (state, info)``, pure and jit-able.
-
-    A move outside the prior's box becomes the null move (``δ = 0``) with acceptance
-    probability 0, so the step has no data-dependent branch around the solver's cache (XLA
-    then updates it in place).
-
-    ``log_density_fn(reward, q, alpha)`` is the model's log density (``alpha`` is ``None``
-    when it is fixed); with a full-Gaussian prior (``state.gaussian``) it must leave the
-    reward site out, and the prior term comes from ``state.prior`` by
-    :func:`gaussian_prior_delta` in O(S).
-    """
-    keys = jax.random.split(rng_key, 8)
-    k_state, k_sign, k_acc, k_solver, k_alpha, k_alpha_acc, k_redraw, k_pick = keys
-    n = problem.num_states
-    reward = state.z["reward"]
-    alpha = state.z.get("alpha")
-    gaussian = state.gaussian
-    dtype = reward.dtype
-    warm = state.i < state.num_warmup
-    # A fixed step moves on its lattice from the start (never ±δ on floats: they drift).
-    adapting = warm if state.adaptation is not None else jnp.array(False)
-
-    j = jax.random.randint(k_state, (), 0, n)
-    sign = jnp.where(jax.random.bernoulli(k_sign), 1, -1).astype(jnp.int32)
-    d_j = state.steps[j]
-    candidate = reward[j] + sign.astype(dtype) * d_j
-    slack = jnp.where(adapting, jnp.zeros((), dtype), 1e-4 * d_j)  # float rounding of δ·k
-    in_box = (candidate >= state.lower - slack) & (candidate <= state.upper + slack)
-    sign = jnp.where(in_box, sign, 0)
-    lattice = state.lattice.at[j].add(sign)
-    continuous_j = reward[j] + sign.astype(dtype) * d_j
-    if redraw_prob > 0:
-        # The redraw: R_j uniform over the box (its lattice points after warm-up), a
-        # proposal independent of R_j and so symmetric; mixed with the ±δ move.
-        bounded = jnp.isfinite(state.lower)
-        redraw = bounded & (jax.random.uniform(k_redraw, dtype=dtype) < redraw_prob)
-        u = jax.random.uniform(k_pick, dtype=dtype)
-        lo_j = jnp.ceil(jnp.where(bounded, state.lower, 0.0) / d_j - 1e-4)
-        hi_j = jnp.floor(jnp.where(bounded, state.upper, 0.0) / d_j + 1e-4)
-        k_new = jnp.clip(jnp.floor(lo_j + u * (hi_j - lo_j + 1.0)), lo_j, hi_j)
-        c_new = jnp.where(bounded, state.lower + u * (state.upper - state.lower), 0.0)
-        in_box = in_box | redraw
-        lattice = jnp.where(redraw, state.lattice.at[j].set(k_new.astype(jnp.int32)), lattice)
-        continuous_j = jnp.where(redraw, c_new, continuous_j)
-    else:
-        redraw = jnp.array(False)
-    on_lattice = reward.at[j].set(state.steps[j] * lattice[j].astype(dtype))
-    continuous = reward.at[j].set(continuous_j)
-    new_reward = jnp.where(adapting, continuous, on_lattice)
-    delta = new_reward[j] - reward[j]
-
-    prop, q, sinfo = solver.propose(problem, state.solver_state, new_reward, j, delta, k_solver)
-    if gaussian is None:
-        lp = jnp.asarray(log_density_fn(new_reward, q, alpha), dtype)
-    else:
-        d_prior = gaussian_prior_delta(state.prior.u[j], gaussian.precision[j, j], delta)
-        new_log_prior = state.prior.log_prior + d_prior
-        lp = new_log_prior + jnp.asarray(log_density_fn(new_reward, q, alpha), dtype)
-    accept_prob = jnp.where(in_box, jnp.minimum(1.0, jnp.exp(lp - state.lp)), 0.0)
-    accept_prob = jnp.where(jnp.isnan(accept_prob), 0.0, accept_prob).astype(dtype)
-    accept = jax.random.uniform(k_acc, dtype=dtype) < accept_prob
-    commit = getattr(solver, "commit", None)
-    if commit is not None:
-        sstate = commit(problem, state.solver_state, prop, new_reward, accept)
-    else:  # a solver without ``commit`` returns its new state as the proposal
-        sstate = jax.tree.map(lambda a, b: jnp.where(accept, a, b), prop, state.solver_state)
-    called = jnp.asarray(sinfo.solver_called) & in_box
-    lattice = jnp.where(accept, lattice, state.lattice)
-    reward = jnp.where(accept, new_reward, reward)
-    lp = jnp.where(accept, lp, state.lp)
-    prior = state.prior
-    if gaussian is not None:
-        # P is symmetric: its row j (contiguous) is the column P[:, j]. O(S).
-        rho = jnp.where(accept, delta, jnp.zeros((), dtype))
-        prior = GaussianPriorState(
-            u=prior.u + rho * gaussian.precision[j],
-            log_prior=jnp.where(accept, new_log_prior, prior.log_prior),
-        )
-        prior, lp = _maybe_refresh(gaussian, prior, lp, reward, (state.i + 1) % PRIOR_REFRESH == 0)
-
-    # ------------------------------------------------ shift: R + δ·1 (a solver's ``shift``)
-    # The Boltzmann likelihood is invariant to R → R + c·1 (every Q moves by c/(1 − γ)), so
-    # the single-coordinate walk crawls along that direction; this symmetric move (all
-    # states ±δ, on the lattice after warm-up) crosses it in O(box/δ) steps. A separate MH
-    # kernel composed with the coordinate move: the target is unchanged.
-    shift = getattr(solver, "shift", None) if shift_move else None
-    if shift is not None and gaussian is None and not per_state:
-        k_shift, k_shift_acc = jax.random.split(k_alpha)
-        k_alpha = jax.random.fold_in(k_alpha, 1)
-        s_sign = jnp.where(jax.random.bernoulli(k_shift), 1, -1).astype(jnp.int32)
-        d = state.steps[0]
-        s_lat = lattice + s_sign
-        s_reward = jnp.where(
-            adapting, reward + s_sign.astype(dtype) * d, state.steps * s_lat.astype(dtype)
-        )
-        s_slack = jnp.where(adapting, jnp.zeros((), dtype), 1e-4 * d)
-        s_in = jnp.all(s_reward >= state.lower - s_slack) & jnp.all(
-            s_reward <= state.upper + s_slack
-        )
-        s_c = jnp.where(s_in, s_reward[0] - reward[0], jnp.zeros((), dtype))
-        s_state = shift(problem, sstate, s_c)
-        s_q = solver.q_values(problem, s_state, s_reward)
-        s_lp = jnp.asarray(log_density_fn(s_reward, s_q, alpha), dtype)
-        s_prob = jnp.where(s_in, jnp.minimum(1.0, jnp.exp(s_lp - lp)), 0.0)
-        s_take = jax.random.uniform(k_shift_acc, dtype=dtype) < s_prob
-        # Applied again with c = 0 when rejected: no select over the solver's (S, S) cache.
-        sstate = shift(problem, sstate, jnp.where(s_take, s_c, jnp.zeros((), dtype)))
-        lattice = jnp.where(s_take, s_lat, lattice)
-        reward = jnp.where(s_take, s_reward, reward)
-        lp = jnp.where(s_take, s_lp, lp)
-
-    # ------------------------------------------------ α: a Metropolis move on log α
-    alpha_accept_prob = jnp.zeros((), dtype)
-    alpha_step, alpha_adaptation = state.alpha_step, state.alpha_adaptation
-    if alpha is not None:
-        q_now = solver.q_values(problem, sstate, reward)
-        log_a = jnp.log(alpha)
-        log_a_new = log_a + alpha_step * jax.random.normal(k_alpha, dtype=dtype)
-        a_new = jnp.exp(log_a_new)
-        rest = jnp.asarray(log_density_fn(reward, q_now, a_new), dtype)
-        lp_a = rest if gaussian is None else prior.log_prior + rest
-        alpha_accept_prob = jnp.minimum(1.0, jnp.exp(lp_a - lp + log_a_new - log_a))
-        alpha_accept_prob = jnp.where(jnp.isnan(alpha_accept_prob), 0.0, alpha_accept_prob)
-        alpha_accept_prob = alpha_accept_prob.astype(dtype)
-        take = jax.random.uniform(k_alpha_acc, dtype=dtype) < alpha_accept_prob
-        alpha = jnp.where(take, a_new, alpha)
-        lp = jnp.where(take, lp_a, lp)
-        _, a_update, _ = dual_averaging(ALPHA_TARGET_ACCEPT)
-        adapted = a_update(alpha_adaptation, 0, alpha_accept_prob)
-        alpha_adaptation = _select(warm, adapted, alpha_adaptation)
-        alpha_step = jnp.where(warm, jnp.exp(alpha_adaptation.log_step[0]), alpha_step)
-        frozen = jnp.exp(alpha_adaptation.log_step_avg[0])
-        alpha_step = jnp.where(state.i + 1 == state.num_warmup, frozen, alpha_step)
-
-    # ------------------------------------------------ step-size adaptation (warm-up only)
-    steps, adaptation = state.steps, state.adaptation
-    if adaptation is not None:
-        _, update, _ = dual_averaging(target_accept_prob)
-        adapted = update(adaptation, j if per_state else 0, accept_prob)
-        adaptation = _select(adapting & ~redraw, adapted, adaptation)  # ±δ moves only
-        now = jnp.minimum(jnp.broadcast_to(jnp.exp(adaptation.log_step), (n,)), state.max_step)
-        steps = jnp.where(adapting, now, steps)
-
-    values = {"reward": reward} if alpha is None else {"reward": reward, "alpha": alpha}
-    new = state._replace(
-        i=state.i + 1,
-        z=values,
-        lattice=lattice,
-        steps=steps,
-        solver_state=sstate,
-        lp=lp,
-        num_solver_calls=state.num_solver_calls + called.astype(jnp.int32),
-        alpha_step=alpha_step,
-        alpha_adaptation=alpha_adaptation,
-        adaptation=adaptation,
-        prior=prior,
-    )
-    if adaptation is not None:
-        finishing = state.i + 1 == state.num_warmup
-        new = _finish_warmup(new, finishing, problem, solver, log_density_fn, k_solver)
-    info = PolicyWalkInfo(
-        accept_prob=accept_prob,
-        is_accepted=accept,
-        solver_called=called,
-        num_switches=jnp.asarray(sinfo.num_switches, jnp.int32),
-        alpha_accept_prob=alpha_accept_prob,
-    )
-    return new, info
-
-
-def _select(pred, a, b):
-    return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
-
-
-def _finish_warmup(state, due, problem, solver, log_density_fn, rng_key):
-    """Freeze the adapted steps and snap the chain onto their lattice, when ``due``.
-
-    The frozen step of each group is its dual-averaged value (at most ``max_step``); the
-    reward is rounded onto the lattice ``δ·ℤ`` inside the box; the solver is
-    moved there by one single-coordinate proposal per state (each committed), and ``lp`` (and
-    a Gaussian prior's cached term) is recomputed from scratch. A while loop of zero or one
-    iteration, so that no conditional copies the solver's cache.
-    """
-    n = problem.num_states
-    dtype = state.steps.dtype
-    bounded = jnp.isfinite(state.lower)
-
-    def body(carry):
-        st, _ = carry
-        frozen = jnp.broadcast_to(jnp.exp(st.adaptation.log_step_avg), (n,)).astype(dtype)
-        steps = jnp.minimum(frozen, st.max_step)
-        big = jnp.asarray(2**30, dtype)
-        lo = jnp.where(bounded, jnp.ceil(st.lower / steps - 1e-4), -big)
-        hi = jnp.where(bounded, jnp.floor(st.upper / steps + 1e-4), big)
-        reward = st.z["reward"]
-        lattice = jnp.clip(jnp.round(reward / steps), lo, hi).astype(jnp.int32)
-        target = steps * lattice.astype(dtype)
-
-        def move(s, c):
-            sst, cur = c
-            new = cur.at[s].set(target[s])
-            prop, _, _ = solver.propose(problem, sst, new, s, new[s] - cur[s], rng_key)
-            commit = getattr(solver, "commit", None)
-            if commit is None:
-                return prop, new
-            return commit(problem, sst, prop, new, jnp.array(True)), new
-
-        sstate, reward = lax.fori_loop(0, n, move, (st.solver_state, reward))
-        q = solver.q_values(problem, sstate, reward)
-        alpha = st.z.get("alpha")
-        rest = jnp.asarray(log_density_fn(reward, q, alpha), dtype)
-        prior = st.prior
-        if st.gaussian is not None:
-            prior = _refresh_gaussian(st.gaussian, reward)
-            lp = prior.log_prior + rest
-        else:
-            lp = rest
-        values = dict(st.z, reward=reward)
-        st = st._replace(
-            z=values, lattice=lattice, steps=steps, solver_state=sstate, lp=lp, prior=prior
-        )
-        return st, jnp.array(False)
-
-    state, _ = lax.while_loop(lambda c: c[1], body, (state, due))
-    return state
-
-
-def _maybe_refresh(gaussian: GaussianPrior, prior: GaussianPriorState, lp, reward, due):
-    """Recompute ``u`` and ``log N(R)`` from scratch when ``due``, shifting ``lp`` to match.
-
-    A while loop of zero or one iteration (not a conditional): under ``vmap`` it stays one
-    O(S²) product per :data:`PRIOR_REFRESH` iterations instead of one per step.
-    """
-
-    def body(c):
-        pr, lp_, _ = c
-        fresh = _refresh_gaussian(gaussian, reward)
-        return fresh, lp_ + (fresh.log_prior - pr.log_prior), jnp.array(False)
-
-    prior, lp, _ = lax.while_loop(lambda c: c[2], body, (prior, lp, due))
-    return prior, lp
 
 
 # ``MCMC(PolicyWalk(...), progress_bar=False)`` runs its chains by the compiled programs of

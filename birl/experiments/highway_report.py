@@ -193,8 +193,8 @@ def write_highway_report(
     tables = dict(metrics=result.metrics, summary=result.summary, folds=folds,
                   scenarios=result.scenarios, expectation=expect,
                   posterior_states=states)  # fmt: skip
-    for name, frame in tables.items():
-        frame.to_csv(out / f"{name}.csv", index=False)
+    for name in ("scenarios", "posterior_states"):  # the shown tables get their CSV copies
+        tables[name].to_csv(out / f"{name}.csv", index=False)  # from write_html_report
     conv = result.convergence
     verdict = "converged" if conv["converged"] else "NOT CONVERGED"
     fig = _reward_map(hf, result, verdict)
@@ -225,8 +225,14 @@ def write_highway_report(
              f"demonstrations of the training scenarios; IDM calibrated and behaviour cloning "
              f"fitted on the same training scenarios.{bad}"
              + (f" Command: {command}" if command else ""))  # fmt: skip
+    # indexed frames: their CSV copies (written by write_html_report) keep the key as a column
+    by_method, by_scenario = (
+        result.summary.set_index("method"),
+        result.metrics.set_index("scenario"),
+    )
+    by_fold, by_fold_e = folds.set_index("fold"), expect.set_index("fold")
     sections = {
-        "Summary per method": [TableBlock(result.summary, caption="Per method over the "
+        "Summary per method": [TableBlock(by_method, caption="Per method over the "
                                "held-out scenarios: A's position RMSE (mean, median; ft and m), "
                                "minimum net gaps to B (while B is in the merge lane) and to C, "
                                "collisions (a gap below 0), scenarios where the method is "
@@ -245,18 +251,18 @@ def write_highway_report(
                         "states, averaged over V_AC, D_AC and the folds); the dashed box is "
                         "where B is close and slower, where the thesis expects A to yield "
                         "(low reward, braking)."),
-            TableBlock(expect, caption="Per fold, over the visited states: mean reward in the "
+            TableBlock(by_fold_e, caption="Per fold, over the visited states: mean reward in the "
                        "yield zone and elsewhere, the posterior probability that the zone's "
                        "is lower, and the mean learned action (ft/s²) in and out of it.",
                        name="expectation"),
         ],
-        "Folds and chains": [TableBlock(folds, caption="Per fold: scenarios trained on "
+        "Folds and chains": [TableBlock(by_fold, caption="Per fold: scenarios trained on "
                              "and held out, demonstrations, the chains' worst R-hat and least "
                              "bulk ESS over all 625 states and over the states the "
                              "demonstrations visit, their median R-hat, IDM's calibrated "
                              "parameters (v0 in ft/s, headway in s, jam gap in ft, "
                              "accelerations in ft/s²).", name="folds")],
-        "Held-out scenarios": [*blocks, TableBlock(result.metrics, caption="Per held-out "
+        "Held-out scenarios": [*blocks, TableBlock(by_scenario, caption="Per held-out "
                                "scenario × method (the scenario's fold and source file).",
                                name="metrics")],
     }  # fmt: skip

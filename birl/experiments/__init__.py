@@ -27,7 +27,9 @@ Run Table 6.1 (2 worker processes) and write its report under ``runs/table61/rep
 * driving: :mod:`~birl.experiments.driving` (BIRL fits of the driving domains,
   :class:`DrivingBIRLConfig`, :func:`fit_birl`), :mod:`~birl.experiments.carfollowing` (fit on
   training pairs, save, evaluate on any pairs file, cross-validate) and
-  :mod:`~birl.experiments.highway` (the on-ramp merge) — loaded on first use.
+  :mod:`~birl.experiments.highway` (the on-ramp merge, evaluated by leave-scenarios-out
+  cross-validation; its report in :mod:`~birl.experiments.highway_report`) — loaded on first
+  use.
 
 The domains (:mod:`birl.domains`) hold data and simulators; everything here runs them.
 Importing this package loads neither torch nor dask.
@@ -83,6 +85,7 @@ __all__ = [
     "available_methods",
     "build_report",
     "crossvalidate_carfollowing",
+    "crossvalidate_highway",
     "evaluate_carfollowing",
     "evaluate_scenario",
     "fit_birl",
@@ -119,6 +122,7 @@ _LAZY = {
     "run_highway_demo": "highway",
     "fit_scenario": "highway",
     "evaluate_scenario": "highway",
+    "crossvalidate_highway": "highway",
 }
 
 

@@ -1,4 +1,4 @@
-"""Car following on real NGSIM I-80 pairs: the data, its checks and the lifted MDP (DESIGN §6.4).
+"""Car following on real NGSIM I-80 pairs: the data, its checks and the lifted MDP.
 
 The follower of each leader–follower pair (the shipped file,
 :func:`birl.domains.ngsim.read_pairs`, or any file in its schema, :func:`read_pairs_file`;

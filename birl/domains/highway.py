@@ -1,4 +1,4 @@
-"""The on-ramp merge as a 625-state lifted MDP: bins, simulator, scenarios (DESIGN §6.3).
+"""The on-ramp merge as a 625-state lifted MDP: bins, simulator, scenarios.
 
 **States.** Four variables of each A–B–C frame (:func:`~birl.domains.highway_extract.extract_abc`;
 ft, ft/s): ``D_AC = Y_A − Y_C``, ``D_AB = Y_A − Y_B``, ``V_AC = V_A − V_C``, ``V_AB = V_A − V_B``,

@@ -1,4 +1,4 @@
-"""A–B–C on-ramp merge scenarios from NGSIM-format trajectories (thesis §5.2.5, DESIGN §6.3).
+"""A–B–C on-ramp merge scenarios from NGSIM-format trajectories (thesis §5.2.5).
 
 B merges from the on-ramp (lane 7 on I-80) into the rightmost mainline lane (6) between a
 follower A (the expert whose behaviour is learned) and a leader C. From a trajectory frame

@@ -1,7 +1,7 @@
 """The I-80 Powell Street on-ramp simulated with Eclipse SUMO, written as NGSIM trajectories.
 
 The NGSIM I-80 files cannot be downloaded where the package is built and tested, so the merge
-pipeline (DESIGN §6.3) runs on a SUMO simulation of the same study section, converted to the
+pipeline runs on a SUMO simulation of the same study section, converted to the
 raw 18-column NGSIM format. All SUMO input is generated at run time (plain XML → netconvert;
 ``sumo`` driven through TraCI); SUMO is the optional extra ``pip install "birl[sumo]"``,
 imported only when a simulation runs.

@@ -1,4 +1,4 @@
-"""Object-World: the thesis variant (angle action) and Levine's canonical one (DESIGN §6.1–6.2).
+"""Object-World: the thesis variant (angle action) and Levine's canonical one.
 
 >>> from birl.domains import objectworld
 >>> world = objectworld.thesis(setting=2, seed=0)        # 5×5, 2 blue + 1 red, K = 16

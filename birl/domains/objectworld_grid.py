@@ -1,4 +1,4 @@
-"""Grid geometry shared by both Object-World variants (DESIGN §6.1, §6.2).
+"""Grid geometry shared by both Object-World variants.
 
 Cells of an ``n × n`` grid are indexed row-major from the bottom-left corner:
 

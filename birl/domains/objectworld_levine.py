@@ -1,4 +1,4 @@
-"""Object-World of Levine, Popović & Koltun (NIPS 2011), the GPIRL benchmark (DESIGN §6.2).
+"""Object-World of Levine, Popović & Koltun (NIPS 2011), the GPIRL benchmark.
 
 An ``n × n`` grid (state ``s = y·n + x``) with 5 discrete actions, in this order:
 
@@ -307,7 +307,7 @@ def levine(
     length: int = 8,
     objects=None,
 ) -> LevineWorld:
-    """Build a Levine Object-World instance (DESIGN §6.2).
+    """Build a Levine Object-World instance.
 
     Parameters
     ----------

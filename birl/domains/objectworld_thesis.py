@@ -1,4 +1,4 @@
-"""Object-World, thesis variant: a grid with a continuous heading-angle action (DESIGN §6.1).
+"""Object-World, thesis variant: a grid with a continuous heading-angle action.
 
 An ``N × N`` grid (state ``s = y·N + x``) holds objects on distinct random cells, each with an
 outer colour: 1 (blue), 2 (red), 3 (distractors, optional). With ``d_c(s)`` the distance from
@@ -74,7 +74,7 @@ TRANSITIONS = ("exact", "monte_carlo")
 
 @dataclass(frozen=True)
 class ThesisSetting:
-    """One row of the ILE table's settings (DESIGN §6.1)."""
+    """One row of the ILE table's settings."""
 
     n: int
     """Grid side ``N``."""
@@ -426,7 +426,7 @@ def thesis(
     objects=None,
     seed: int = 0,
 ) -> ThesisWorld:
-    """Build a thesis Object-World instance (DESIGN §6.1).
+    """Build a thesis Object-World instance.
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""Car following on real I-80 pairs: fit on training pairs, save, score on any pairs (DESIGN §6.4).
+"""Car following on real I-80 pairs: fit on training pairs, save, score on any pairs.
 
 :func:`fit_carfollowing` learns everything from the **training pairs only**: the state bins
 (:func:`~birl.domains.carfollowing.fit_binning`), the transition model, the demonstrations,

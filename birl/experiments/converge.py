@@ -1,4 +1,4 @@
-"""PolicyWalk runs that stop when their chains have mixed (DESIGN §3a).
+"""PolicyWalk runs that stop when their chains have mixed.
 
 :func:`run_until_converged` runs ``num_chains ≥ 2`` (default 4) chains from over-dispersed
 starts (each a uniform lattice point of the prior's box, or a prior draw for an unbounded
@@ -114,7 +114,7 @@ def run_until_converged(
     thinning : int
         Every ``thinning``-th iteration is recorded.
     rhat_max, ess_min : float
-        The thresholds (DESIGN §3a: 1.05 and 400 for PolicyWalk).
+        The thresholds (1.05 and 400 for PolicyWalk).
     warn : bool
         Emit a :class:`NotConvergedWarning` naming the worst R-hat and ESS when the cap
         stopped the run.

@@ -1,4 +1,4 @@
-"""BIRL fitted to a driving problem: the chains and the policy they imply (DESIGN §6.3, §6.4).
+"""BIRL fitted to a driving problem: the chains and the policy they imply.
 
 Shared by the car-following (:mod:`birl.experiments.carfollowing`) and merge
 (:mod:`birl.experiments.highway`) drivers: :func:`fit_birl` runs PolicyWalk with the exact

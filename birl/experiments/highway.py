@@ -1,4 +1,4 @@
-"""The on-ramp merge driven by learned policies: fit per scenario, drive A, compare (DESIGN §6.3).
+"""The on-ramp merge driven by learned policies: fit per scenario, drive A, compare.
 
 **Driving** (:func:`evaluate_scenario`): B and C replayed from the data, A started at its real
 first frame; at each decision step A's bin is computed from its simulated gaps and speeds, the

@@ -213,7 +213,7 @@ def run_experiment(
     Parameters
     ----------
     domain : str
-        ``"objectworld"`` (the thesis Object-World, DESIGN §6.1).
+        ``"objectworld"`` (the thesis Object-World).
     settings : str, int or sequence of int
         Table rows, e.g. ``(1, 2, 3, 4, 5)`` or ``"1-5"`` (:func:`parse_settings`).
     trials : int

@@ -51,7 +51,7 @@ __all__ = [
 ]
 
 DOMAINS = ("objectworld",)
-"""Domains an experiment runs on: ``"objectworld"`` is the thesis Object-World (DESIGN §6.1)."""
+"""Domains an experiment runs on: ``"objectworld"`` is the thesis Object-World."""
 
 _METRIC_PROBLEMS: dict[str, Problem] = {}
 
@@ -64,7 +64,7 @@ def check_domain(domain: str) -> str:
 
 
 def domain_settings(domain: str) -> tuple[int, ...]:
-    """The settings of a domain's table (Object-World: 1..5, DESIGN §6.1)."""
+    """The settings of a domain's table (Object-World: 1..5)."""
     check_domain(domain)
     return tuple(sorted(objectworld.SETTINGS))
 

@@ -2,7 +2,7 @@
 
 The solver keeps, with its policy π, the inverse ``M = (I − γ T_π)⁻¹``, ``V = M R`` and
 ``F[s, k] = γ Σ_s' T[s, k, s'] V(s')`` (so ``Q = R[:, None] + F``). Two updates make
-PolicyWalk fast (DESIGN §3.5):
+PolicyWalk fast:
 
 * **Rank-1 reward change.** A proposal moves ``R_j`` by ``ρ``, so
   ``V ← V + ρ M e_j`` and ``F ← F + γ T (ρ M e_j)``: O(S·K·B) with B the largest number of

@@ -1,4 +1,4 @@
-"""MAP fitting by L-BFGS with random restarts: MaxEnt IRL and GPIRL (DESIGN §7).
+"""MAP fitting by L-BFGS with random restarts: MaxEnt IRL and GPIRL.
 
 The objectives live in :mod:`birl.models.maxent` and :mod:`birl.models.gpirl`; this module
 minimises their negatives with SciPy's L-BFGS-B, the value and gradient coming from one

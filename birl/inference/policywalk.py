@@ -1,6 +1,6 @@
 """PolicyWalk: Metropolis–Hastings on a reward lattice with a cached optimal policy.
 
-Ramachandran & Amir (2007), Alg. PolicyWalk; thesis Alg. 9; DESIGN §3. One step:
+Ramachandran & Amir (2007), Alg. PolicyWalk; thesis Alg. 9. One step:
 
 1. Propose ``R̃``: pick a state ``j`` uniformly, move its lattice coordinate by ±1 (each with
    probability ½), ``R̃ = δ·k̃``. A move outside the prior's box is rejected (the chain repeats

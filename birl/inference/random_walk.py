@@ -1,4 +1,4 @@
-"""Random-walk action-distribution spaces (thesis Alg. 6, DESIGN §5).
+"""Random-walk action-distribution spaces (thesis Alg. 6).
 
 Per state, a simple random walk over candidate means on a lattice of step ``h`` over the
 action interval, started at the mean of ``π(s)``, collects the distinct means it visits. It

@@ -170,7 +170,7 @@ class TRPOConfig:
     critic_iterations: int = 20
     """L-BFGS iterations of each critic fit (``advantage="critic"``)."""
     staleness_tol: float = 0.05
-    """A candidate beating the policy by more than this makes it stale (DESIGN §3.6)."""
+    """A candidate beating the policy by more than this makes it stale."""
     staleness_baseline: bool = False
     """``resolve="warm"`` only. ``True``: count a candidate's lead over the policy from its lead
     when the policy was solved, so the solver's residual suboptimality does not make every
@@ -178,7 +178,7 @@ class TRPOConfig:
     likelihood then uses ``Q`` of a policy known to be suboptimal; ``False`` (default): the
     plain rule ``Q^π(s, Δ) − V^π(s) > tol``."""
     walk_steps: int = 10
-    """``n``: steps of the per-state random walk of candidate means (DESIGN §5)."""
+    """``n``: steps of the per-state random walk of candidate means."""
     walk_step_size: float = 0.1
     """``h``: lattice step of the random walk, in action units (radians for an angle)."""
     policy_samples: int = 400

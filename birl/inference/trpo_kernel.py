@@ -14,7 +14,7 @@ is unconstrained and the environment takes the angle modulo ``2π``; on an inter
 Ratios and KL divergences use this density of the drawn ``u``. The flat ``θ`` holds, per
 layer, ``W`` (out × in, row-major) then ``b``, and finally ``ℓ`` (:func:`mlp_forward`).
 
-**Kernel state** (:class:`TRPOPolicyState`, DESIGN §3): ``θ``, the policy's ``T_π``,
+**Kernel state** (:class:`TRPOPolicyState`): ``θ``, the policy's ``T_π``,
 ``M = (I − γT_π)⁻¹``, ``V^π = M R``, ``γ T V`` over the lifted MDP's ``K`` candidates and the
 rows of the random-walk candidates ``N(mean_s + h·o, σ²)``, ``|o| ≤ r`` (:func:`walk_reach`),
 around the policy's mean — all estimated once per solved policy (thesis Alg. 7/8: sample,

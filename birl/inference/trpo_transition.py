@@ -1,6 +1,6 @@
 """The Gaussian policy's transition ``T_π`` in closed form, where the domain gives one.
 
-A Gaussian policy ``a = wrap(mean_s + std·ε)`` of the thesis Object-World (DESIGN §6.1) moves
+A Gaussian policy ``a = wrap(mean_s + std·ε)`` of the thesis Object-World moves
 to neighbour ``j`` with the sector probability
 
     P_j(s) = move_prob · P(φ ∈ sector j | φ ~ wrapped N(mean_s, std²))

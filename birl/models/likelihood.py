@@ -1,4 +1,4 @@
-"""The BIRL likelihood and its NumPyro model function (DESIGN §2).
+"""The BIRL likelihood and its NumPyro model function.
 
 Expert model (Boltzmann over candidate distributions, then the action from the chosen one):
 

@@ -254,7 +254,7 @@ def _neighbourhoods(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True, eq=False)
 class Problem:
-    """A finite lifted MDP (DESIGN §1).
+    """A finite lifted MDP.
 
     Build one with :meth:`from_tabular` (discrete actions) or :meth:`continuous`
     (candidate Gaussian action distributions over an :class:`ActionSpace`); the online

@@ -1,6 +1,6 @@
 """BIRL with a GP prior vs plain BIRL vs GPIRL vs MaxEnt on Levine's Object-World (EVD).
 
-Levine, Popović & Koltun's benchmark (NIPS 2011; DESIGN §6.2): ``objectworld.levine(n=16,
+Levine, Popović & Koltun's benchmark (NIPS 2011): ``objectworld.levine(n=16,
 determinism=0.7, seed=s)``, 16 demonstrations of length 8 from the optimal expert, rewards
 +5 / −10 / 0. Each learner's reward is scored by the expected value difference
 (:func:`birl.reports.evd`: ``mean_s V^{π*}(s) − V^{π_L}(s)`` under the true reward, ``π_L``

@@ -208,7 +208,7 @@ def main():
     for n in (10, 16):
         w = objectworld.levine(n=n, determinism=0.7, seed=0)
         demos = w.demonstrations(jax.random.key(1), num_trajectories=16, length=8)
-        # Levine's reward is +5 / −10 (DESIGN §6.2): the prior box must hold it.
+        # Levine's reward is +5 / −10: the prior box must hold it.
         cases.append((f"Levine n={n} (S={n * n}, A=5)", w.problem, demos, 0.5, 10.0))
     w = objectworld.thesis(n=25, num_colour1=8, num_colour2=8, num_candidates=32, seed=0)
     demos = w.demonstrations(jax.random.key(1), num_trajectories=50, length=4)

@@ -1,4 +1,4 @@
-"""Object-World, thesis and Levine variants (DESIGN §6.1, §6.2)."""
+"""Object-World, thesis and Levine variants."""
 
 from __future__ import annotations
 

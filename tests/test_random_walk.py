@@ -1,4 +1,4 @@
-"""Random-walk action-distribution spaces (thesis Alg. 6, DESIGN §5)."""
+"""Random-walk action-distribution spaces (thesis Alg. 6)."""
 
 import math
 

@@ -119,7 +119,6 @@ def _birl(world, demos: Demonstrations, rng_key, config: BIRLConfig) -> TrialRes
         # The likelihood does not read the features; without them the lifted MDP is the
         # same for every trial of a setting, and so is the compiled chain.
         problem = problem.replace(features=None, info={})
-    solver = None if config.solver == "exact" else _trpo_solver(world, config.trpo)
     common = dict(
         rng_key=rng_key,
         num_warmup=config.num_warmup,
@@ -130,7 +129,7 @@ def _birl(world, demos: Demonstrations, rng_key, config: BIRLConfig) -> TrialRes
         adapt_step_size=config.adapt_step_size,
         redraw_prob=config.redraw_prob,
         shift_move=config.shift_move,
-        solver=solver,
+        solver=None,
         prior=config.prior,
         r_max=config.r_max,
         alpha=config.alpha,

@@ -5,7 +5,12 @@ import numpy as np
 import pytest
 
 from birl.models import Problem, optimal_q, policy_evaluation
-from birl.models.host_mdp import host_policy_iteration, policy_transition, policy_values
+from birl.models.host_mdp import (
+    host_policy_iteration,
+    policy_transition,
+    policy_values,
+    sparse_policy_iteration,
+)
 
 
 def _random_mdp(rng, n=12, k=4):
@@ -36,6 +41,37 @@ def test_a_warm_start_at_the_optimum_stops_after_one_evaluation():
     warm = host_policy_iteration(t, 0.9, r, policy=cold.policy)
     assert warm.iterations == 1
     np.testing.assert_array_equal(warm.policy, cold.policy)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_sparse_policy_iteration_reaches_the_dense_fixed_point(seed):
+    rng = np.random.default_rng(seed)
+    t = rng.random((30, 4, 30)) ** 8 * (rng.random((30, 4, 30)) < 0.2)
+    t[..., 0] += 1e-3
+    t /= t.sum(-1, keepdims=True)
+    r = rng.normal(size=30)
+    dense = host_policy_iteration(t, 0.95, r)
+    sparse = sparse_policy_iteration(t, 0.95, r)
+    np.testing.assert_array_equal(sparse.policy, dense.policy)
+    np.testing.assert_allclose(sparse.value, dense.value, atol=1e-9)
+    np.testing.assert_allclose(sparse.q, dense.q, atol=1e-9)
+
+
+def test_car_following_warm_start_is_passed_through():
+    from birl.domains.carfollowing import optimal_q_numpy
+
+    rng = np.random.default_rng(6)
+    t, r = _random_mdp(rng)
+    cold = host_policy_iteration(t, 0.9, r)
+    np.testing.assert_array_equal(optimal_q_numpy(t, 0.9, r), cold.q)
+    near = r + 0.01 * rng.normal(size=r.shape)
+    np.testing.assert_allclose(
+        optimal_q_numpy(t, 0.9, near, policy=cold.policy),
+        optimal_q_numpy(t, 0.9, near),
+        atol=1e-12,
+    )
+    with pytest.raises(ValueError, match="candidate indices"):
+        optimal_q_numpy(t, 0.9, r, policy=np.full(12, 4))
 
 
 def test_stochastic_policy_value_is_the_mixture_of_rows():

@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from birl.models.host_mdp import sparse_policy_iteration
+
 __all__ = [
     "METRICS",
     "OBJECT_DTYPE",
@@ -202,14 +204,10 @@ def solve_policy(
 ):
     """Policy iteration in float64 numpy: the domain's ground-truth expert.
 
-    Policy evaluation iterates ``V ← R + γ T_π V`` over the sparse successor lists until
-    ``‖ΔV‖∞ ≤ eval_tol·(1 − γ)/γ·(1 + max|R|/(1 − γ))``, which puts ``V`` within
-    ``eval_tol·(1 + max|R|/(1 − γ))`` of ``V^π = (I − γ T_π)⁻¹ R`` (no dense solve: a
-    multi-threaded LAPACK call beside JAX's CPU threads can take ~0.3 s on 2 cores). Then
-    ``Q(s, k) = R(s) + γ Σ_s' T[s, k, s'] V(s')`` and a state switches to ``argmax_k Q`` only
-    when its advantage exceeds ``tol·(1 + max|V|)``, so ties keep the lower index and the loop
-    cannot cycle. It starts from the greedy policy of the value-iteration sweeps that warm up
-    ``V`` and ends when no state improves: the same fixed point as
+    :func:`birl.models.host_mdp.sparse_policy_iteration`: evaluation by sweeps over the
+    sparse successor lists to within ``eval_tol·(1 + max|R|/(1 − γ))`` of ``V^π`` (no dense
+    solve), a state switching only when its advantage exceeds ``tol·(1 + max|V|)``, from the
+    greedy policy of value-iteration sweeps: the same fixed point as
     :func:`birl.models.policy_iteration`, without the compilation cost of a JAX loop.
 
     Parameters
@@ -224,43 +222,5 @@ def solve_policy(
     value : numpy.ndarray, shape (S,), ``V^π``
     q : numpy.ndarray, shape (S, K)
     """
-    t = np.asarray(transition, dtype=float)
-    r = np.asarray(reward, dtype=float)
-    num_states, num_actions = t.shape[:2]
-    width = max(int((t > 0).sum(-1).max()), 1)
-    succ = np.argsort(-t, axis=-1, kind="stable")[..., :width]  # (S, K, B)
-    prob = np.take_along_axis(t, succ, axis=-1)
-    s = np.arange(num_states)
-    scale = 1.0 + np.abs(r).max() / (1.0 - gamma)
-    stop = eval_tol * scale * (1.0 - gamma) / max(gamma, 1e-300)
-    max_sweeps = int(np.ceil(np.log(eval_tol / 10) / np.log(max(gamma, 1e-300)))) + 10
-
-    def backup(v):
-        return r[:, None] + gamma * (prob * v[succ]).sum(-1)
-
-    def evaluate(policy, v):
-        idx, p = succ[s, policy], prob[s, policy]
-        for _ in range(max_sweeps):
-            v_new = r + gamma * (p * v[idx]).sum(-1)
-            if np.abs(v_new - v).max() <= stop:
-                return v_new
-            v = v_new
-        return v
-
-    value = np.zeros(num_states)
-    for _ in range(max_sweeps):
-        v_new = backup(value).max(axis=1)
-        done = np.abs(v_new - value).max() <= 1e-6 * scale
-        value = v_new
-        if done:
-            break
-    policy = backup(value).argmax(axis=1)
-    for _ in range(10 * (num_states + num_actions)):
-        value = evaluate(policy, value)
-        q = backup(value)
-        adv = q.max(axis=1) - q[s, policy]
-        switch = adv > tol * (1.0 + np.abs(value).max())
-        if not np.any(switch):
-            return policy.astype(np.int64), value, q
-        policy = np.where(switch, q.argmax(axis=1), policy)
-    raise RuntimeError("policy iteration did not converge; the transition tensor is invalid")
+    out = sparse_policy_iteration(transition, gamma, reward, tol=tol, eval_tol=eval_tol)
+    return out.policy, out.value, out.q

@@ -8,9 +8,15 @@ serves all of them:
 * :func:`policy_transition` — ``T_π[s, s'] = T[s, π(s), s']`` for a deterministic policy, or
   ``Σ_k π(k | s) T[s, k, s']`` for a stochastic one;
 * :func:`policy_values` — ``V^π = (I − γ T_π)⁻¹ R`` by one dense solve;
-* :func:`host_policy_iteration` — Howard's policy iteration from candidate 0, a state
-  switching only when its advantage exceeds ``tol`` (ties keep the current candidate, so it
-  cannot cycle), returning ``Q*``, the policy and ``V*``.
+* :func:`host_policy_iteration` — Howard's policy iteration from candidate 0 (or a given
+  policy), a state switching only when its advantage exceeds ``tol`` (ties keep the current
+  candidate, so it cannot cycle), returning ``Q*``, the policy and ``V*``;
+* :func:`sparse_policy_iteration` — the same improvement loop with policy evaluation by
+  sweeps over each row's nonzero successors instead of a dense solve (for transition tensors
+  with few successors per row, the grid worlds').
+
+Callers: the car-following and merge fits (``optimal_q_numpy``), the Object-World experts
+(``solve_policy``), the report metrics (``policy_value``) and the TRPO solver's critic.
 """
 
 from __future__ import annotations
@@ -19,7 +25,13 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["HostPolicyIteration", "host_policy_iteration", "policy_transition", "policy_values"]
+__all__ = [
+    "HostPolicyIteration",
+    "host_policy_iteration",
+    "policy_transition",
+    "policy_values",
+    "sparse_policy_iteration",
+]
 
 
 def _transition(transition) -> np.ndarray:
@@ -125,12 +137,103 @@ def host_policy_iteration(
     pol = np.zeros(n, dtype=np.int64) if policy is None else np.asarray(policy, dtype=np.int64)
     if pol.shape != (n,) or np.any((pol < 0) | (pol >= k)):
         raise ValueError(f"policy must be (S,) = ({n},) candidate indices in [0, {k})")
-    rows = np.arange(n)
-    for it in range(1, int(max_iter) + 1):
-        v = np.linalg.solve(np.eye(n) - g * t[rows, pol], r)
-        q = r[:, None] + g * (t @ v)
-        switch = q.max(1) - q[rows, pol] > tol
+    rows, eye = np.arange(n), np.eye(n)
+    out = _improve(
+        lambda p, _: np.linalg.solve(eye - g * t[rows, p], r),
+        lambda v: r[:, None] + g * (t @ v),
+        lambda _: tol,
+        pol,
+        None,
+        int(max_iter),
+    )
+    if out is None:
+        raise RuntimeError(f"policy iteration did not converge in {max_iter} iterations")
+    return out
+
+
+def sparse_policy_iteration(
+    transition, gamma, reward, *, tol: float = 1e-10, eval_tol: float = 1e-12
+) -> HostPolicyIteration:
+    """Policy iteration in float64 with evaluation by sweeps over the nonzero successors.
+
+    Each row ``T[s, k]`` is cut to its ``B`` largest entries (``B`` the most nonzeros of any
+    row, so nothing is lost). Policy evaluation iterates ``V ← R + γ T_π V`` until
+    ``‖ΔV‖∞ ≤ eval_tol·(1 − γ)/γ·(1 + max|R|/(1 − γ))``, which puts ``V`` within
+    ``eval_tol·(1 + max|R|/(1 − γ))`` of ``V^π = (I − γ T_π)⁻¹ R`` (no dense solve: a
+    multi-threaded LAPACK call beside JAX's CPU threads can take ~0.3 s on 2 cores). Then
+    ``Q(s, k) = R(s) + γ Σ_s' T[s, k, s'] V(s')`` and a state switches to ``argmax_k Q`` only
+    when its advantage exceeds ``tol·(1 + max|V|)``, so ties keep the lower index and the loop
+    cannot cycle. It starts from the greedy policy of the value-iteration sweeps that warm up
+    ``V`` (stopped at ``‖ΔV‖∞ ≤ 10⁻⁶·(1 + max|R|/(1 − γ))``) and ends when no state improves:
+    the fixed point of :func:`host_policy_iteration`. ``RuntimeError`` after
+    ``10·(S + K)`` improvements (only an invalid tensor needs that many).
+
+    Examples
+    --------
+    The two-state example of :func:`host_policy_iteration`:
+
+    >>> T = np.zeros((2, 2, 2))
+    >>> T[0, 0, 0] = T[1, 0, 1] = 1.0     # stay
+    >>> T[0, 1, 1] = T[1, 1, 0] = 1.0     # move
+    >>> out = sparse_policy_iteration(T, 0.5, [0.0, 1.0])
+    >>> out.policy.tolist(), out.value.round(9).tolist(), out.q.round(9).tolist()
+    ([1, 0], [1.0, 2.0], [[0.5, 1.0], [2.0, 1.5]])
+    """
+    t = _transition(transition)
+    gamma = _gamma(gamma)
+    num_states, num_actions = t.shape[:2]
+    r = _reward(reward, num_states)
+    width = max(int((t > 0).sum(-1).max()), 1)
+    succ = np.argsort(-t, axis=-1, kind="stable")[..., :width]  # (S, K, B)
+    prob = np.take_along_axis(t, succ, axis=-1)
+    s = np.arange(num_states)
+    scale = 1.0 + np.abs(r).max() / (1.0 - gamma)
+    stop = eval_tol * scale * (1.0 - gamma) / max(gamma, 1e-300)
+    max_sweeps = int(np.ceil(np.log(eval_tol / 10) / np.log(max(gamma, 1e-300)))) + 10
+
+    def backup(v):
+        return r[:, None] + gamma * (prob * v[succ]).sum(-1)
+
+    def evaluate(policy, v):
+        idx, p = succ[s, policy], prob[s, policy]
+        for _ in range(max_sweeps):
+            v_new = r + gamma * (p * v[idx]).sum(-1)
+            if np.abs(v_new - v).max() <= stop:
+                return v_new
+            v = v_new
+        return v
+
+    value = np.zeros(num_states)
+    for _ in range(max_sweeps):
+        v_new = backup(value).max(axis=1)
+        done = np.abs(v_new - value).max() <= 1e-6 * scale
+        value = v_new
+        if done:
+            break
+    policy = backup(value).argmax(axis=1).astype(np.int64)
+    out = _improve(
+        evaluate,
+        backup,
+        lambda v: tol * (1.0 + np.abs(v).max()),
+        policy,
+        value,
+        10 * (num_states + num_actions),
+    )
+    if out is None:
+        raise RuntimeError("policy iteration did not converge; the transition tensor is invalid")
+    return out
+
+
+def _improve(evaluate, backup, threshold, policy, value, max_iter: int):
+    """Howard's loop: ``value = evaluate(policy, value)``, ``q = backup(value)``; the states
+    whose advantage exceeds ``threshold(value)`` switch to ``argmax q``. None after
+    ``max_iter`` evaluations without convergence."""
+    rows = np.arange(policy.shape[0])
+    for it in range(1, max_iter + 1):
+        value = evaluate(policy, value)
+        q = backup(value)
+        switch = q.max(1) - q[rows, policy] > threshold(value)
         if not switch.any():
-            return HostPolicyIteration(q, pol, v, it)
-        pol = np.where(switch, q.argmax(1), pol)
-    raise RuntimeError(f"policy iteration did not converge in {max_iter} iterations")
+            return HostPolicyIteration(q, policy, value, it)
+        policy = np.where(switch, q.argmax(1), policy)
+    return None

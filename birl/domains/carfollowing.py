@@ -44,6 +44,7 @@ import pandas as pd
 
 from birl.domains.idm import A_MAX_M, Binning, FollowEpisode, kinematic_step
 from birl.models import ActionSpace, Demonstrations, MonteCarloTransitionModel
+from birl.models.host_mdp import host_policy_iteration
 
 __all__ = [
     "CF_BINNING",
@@ -155,21 +156,12 @@ def optimal_q_numpy(transition, gamma: float, reward, *, tol: float = 1e-10, max
 
     ``transition`` (S, K, S), ``reward`` (S,) → Q* (S, K). A state switches only when its
     advantage exceeds ``tol`` (ties keep the current candidate; the start is ``policy`` (S,),
-    default candidate 0 everywhere: a nearby reward's policy saves iterations).
+    default candidate 0 everywhere: a nearby reward's policy saves iterations):
+    :func:`birl.models.host_mdp.host_policy_iteration`.
     """
-    t = np.asarray(transition, dtype=float)
-    r = np.asarray(reward, dtype=float)
-    n = t.shape[0]
-    policy = np.zeros(n, dtype=np.int64) if policy is None else np.array(policy, dtype=np.int64)
-    for _ in range(int(max_iter)):
-        v = np.linalg.solve(np.eye(n) - gamma * t[np.arange(n), policy], r)
-        q = r[:, None] + gamma * (t @ v)
-        adv = q.max(1) - q[np.arange(n), policy]
-        switch = adv > tol
-        if not switch.any():
-            return q
-        policy = np.where(switch, q.argmax(1), policy)
-    raise RuntimeError(f"policy iteration did not converge in {max_iter} iterations")
+    return host_policy_iteration(
+        transition, gamma, reward, tol=tol, max_iter=max_iter, policy=policy
+    ).q
 
 
 # ----------------------------------------------------------------------------- the problem

@@ -15,8 +15,9 @@ probabilities over the candidates of shape (S, K) (a TRPO policy projected on th
 MDP's candidates), for which ``T_π[s, s'] = Σ_k π(k | s) T[s, k, s']``.
 
 Optimal policies come from :func:`birl.models.policy_iteration` (jit-compiled once per
-problem); values are evaluated in float64 with numpy so that metrics do not inherit the
-float32 rounding of the solver.
+problem); values are evaluated in float64 with numpy
+(:func:`birl.models.host_mdp.policy_values`) so that metrics do not inherit the float32
+rounding of the solver.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import jax
 import numpy as np
 
 from birl.models import Problem, policy_iteration
+from birl.models.host_mdp import policy_values
 
 __all__ = [
     "Trajectory",
@@ -59,9 +61,9 @@ def _check_reward(problem: Problem, reward, name: str) -> np.ndarray:
     return r
 
 
-def _policy_matrix(problem: Problem, policy) -> np.ndarray:
-    """``T_π`` (S, S) in float64 for a deterministic (S,) or stochastic (S, K) policy."""
-    t = np.asarray(problem.transition, dtype=np.float64)
+def _checked_policy(problem: Problem, policy) -> np.ndarray:
+    """A deterministic policy as (S,) int64, a stochastic one as (S, K) float64 rows scaled
+    to sum to 1 (:func:`~birl.models.host_mdp.policy_transition` takes either)."""
     n, k = problem.num_states, problem.num_actions
     pol = np.asarray(policy)
     if pol.shape == (n,):
@@ -73,13 +75,15 @@ def _policy_matrix(problem: Problem, policy) -> np.ndarray:
                     "stochastic policy"
                 )
             pol = pol.astype(np.int64)
+        else:
+            pol = pol.astype(np.int64, copy=False)
         if np.any((pol < 0) | (pol >= k)):
             bad = int(np.argmax((pol < 0) | (pol >= k)))
             raise ValueError(
                 f"policy[{bad}] = {pol[bad]} is not a candidate index; expected integers in "
                 f"[0, {k})"
             )
-        return t[np.arange(n), pol]
+        return pol
     if pol.shape == (n, k):
         probs = pol.astype(np.float64)
         if not np.all(np.isfinite(probs)) or np.any(probs < 0):
@@ -91,8 +95,7 @@ def _policy_matrix(problem: Problem, policy) -> np.ndarray:
                 f"policy probabilities must sum to 1 in every state: row {bad} sums to "
                 f"{sums[bad]:.6g}; expected 1 within {_ROW_TOL}"
             )
-        probs = probs / sums[:, None]
-        return np.einsum("sk,skt->st", probs, t)
+        return probs / sums[:, None]
     raise ValueError(
         f"policy must have shape (S,) = ({n},) (candidate indices) or (S, K) = ({n}, {k}) "
         f"(probabilities); got {pol.shape}"
@@ -143,9 +146,7 @@ def policy_value(problem: Problem, reward, policy) -> np.ndarray:
     """
     problem = _check_problem(problem)
     r = _check_reward(problem, reward, "reward")
-    t_pi = _policy_matrix(problem, policy)
-    a = np.eye(problem.num_states) - problem.gamma * t_pi
-    return np.linalg.solve(a, r)
+    return policy_values(problem.transition, problem.gamma, r, _checked_policy(problem, policy))
 
 
 def _learner_values(problem, true_reward, learned_reward, learned_policy, learned_policy_probs):

@@ -210,7 +210,7 @@ def test_select_inducing_states_pads_demonstrated_states():
     np.testing.assert_array_equal(
         select_inducing_states(jax.random.key(0), demos, 10, 64), np.arange(10)
     )
-    with pytest.raises(ValueError, match="num_inducing must be >= 1"):
+    with pytest.raises(ValueError, match="num_inducing must be an integer >= 1; got 0"):
         select_inducing_states(jax.random.key(0), demos, 20, 0)
     with pytest.raises(ValueError, match=r"demonstration states must lie in \[0, 5\)"):
         select_inducing_states(jax.random.key(0), demos, 5, 8)
@@ -262,7 +262,7 @@ def test_discretise_angle_problem_errors():
     line = Problem.continuous(t, action_space=ActionSpace(low=-1.0, high=1.0), means=[-1.0, 1.0])
     with pytest.raises(ValueError, match="needs a circular action space"):
         discretise_angle_problem(line)
-    with pytest.raises(ValueError, match="num_directions must be >= 2"):
+    with pytest.raises(ValueError, match="num_directions must be an integer >= 2; got 1"):
         discretise_angle_problem(angle_problem(rng), num_directions=1)
 
 

@@ -293,7 +293,7 @@ def test_policy_iteration_reports_and_warns_when_it_widens_its_tolerance():
     # An ordinary reward converges at the plain tolerance, silently.
     ok = policy_iteration(p, np.array([1.0, -0.5, 0.0, 0.3], np.float32), full_output=True)
     assert bool(ok.converged) and float(ok.tol) == pytest.approx(1e-5)
-    with pytest.raises(ValueError, match="max_iter and patience must be >= 1"):
+    with pytest.raises(ValueError, match="max_iter must be an integer >= 1; got 0"):
         policy_iteration(p, r, max_iter=0)
 
 

@@ -42,6 +42,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.optimize
 
+from birl._validate import check_int, check_positive
+
 __all__ = [
     "GPPrior",
     "fit_gp_hyperparameters",
@@ -93,13 +95,7 @@ def median_lengthscales(features) -> np.ndarray:
 
 
 def _positive(name, value, *, allow_inf=False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise TypeError(f"GPPrior.{name} must be a positive number; got {value!r}") from None
-    if not (v > 0 and (allow_inf or np.isfinite(v))):
-        raise ValueError(f"GPPrior.{name} must be a positive number; got {value!r}")
-    return v
+    return check_positive(f"GPPrior.{name}", value, allow_inf=allow_inf)
 
 
 def _scaled_sq_dists(x: np.ndarray, lengthscales: np.ndarray) -> np.ndarray:
@@ -353,10 +349,8 @@ def fit_gp_hyperparameters(
     """
     x = _as_features(features)
     n = x.shape[0]
-    if not (np.isfinite(min_jitter) and min_jitter > 0):
-        raise ValueError(f"min_jitter must be a positive number; got {min_jitter!r}")
-    if int(max_iter) != max_iter or max_iter < 1:
-        raise ValueError(f"max_iter must be an integer >= 1; got {max_iter!r}")
+    check_positive("min_jitter", min_jitter)
+    check_int("max_iter", max_iter)
     if jitter is not None:
         jitter = _positive("jitter", jitter)
     ell0 = median_lengthscales(x)
@@ -366,8 +360,7 @@ def fit_gp_hyperparameters(
                 "fit_gp_hyperparameters needs r_max= (the reward scale) when no reward "
                 "estimate is given; got neither"
             )
-        if not (isinstance(r_max, int | float | np.number) and np.isfinite(r_max) and r_max > 0):
-            raise ValueError(f"r_max must be a positive number; got {r_max!r}")
+        check_positive("r_max", r_max)
         var = (float(r_max) / 2.0) ** 2
         eps = jitter if jitter is not None else max(min_jitter, 0.05 * var)
         return GPPrior(lengthscales=ell0, variance=var, jitter=eps)

@@ -49,6 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import cho_solve
 
+from birl._validate import check_int
 from birl.models.demonstrations import Demonstrations
 from birl.models.maxent import maxent_log_likelihood
 from birl.models.problem import Problem
@@ -220,8 +221,7 @@ def select_inducing_states(rng_key, demos: Demonstrations, num_states: int, num_
     are dropped). Returned sorted, int array of shape (m,), ``m = max(#distinct, num_inducing)``
     capped at ``num_states``.
     """
-    if int(num_inducing) < 1:
-        raise ValueError(f"num_inducing must be >= 1; got {num_inducing}")
+    check_int("num_inducing", num_inducing)
     s, _ = demos.pairs()
     seen = np.unique(np.asarray(s, np.int64))
     if seen.size and (seen[0] < 0 or seen[-1] >= num_states):
@@ -317,9 +317,7 @@ def discretise_angle_problem(
             f"discretise_angle_problem needs a circular action space; got [{space.low}, "
             f"{space.high}] (not circular)"
         )
-    n = int(num_directions)
-    if n < 2:
-        raise ValueError(f"num_directions must be >= 2; got {num_directions}")
+    n = check_int("num_directions", num_directions, 2)
     width = space.width
     max_offset = width / (4 * n) if max_offset is None else float(max_offset)
     directions = space.low + width * np.arange(n) / n

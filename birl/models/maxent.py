@@ -35,6 +35,7 @@ import numpy as np
 from jax import lax
 from jax.scipy.special import logsumexp
 
+from birl._validate import check_int, check_positive
 from birl.models.demonstrations import Demonstrations
 from birl.models.problem import Problem
 
@@ -183,18 +184,14 @@ def soft_value_iteration(
         raise ValueError(
             f"reward must have shape (S,) = ({problem.num_states},); got {reward.shape}"
         )
-    tol = _default_tol(dtype) if tol is None else float(tol)
-    if not tol > 0:
-        raise ValueError(f"tol must be positive; got {tol}")
-    if int(max_iter) < 1:
-        raise ValueError(f"max_iter must be >= 1; got {max_iter}")
+    tol = _default_tol(dtype) if tol is None else check_positive("tol", tol)
+    check_int("max_iter", max_iter)
     if method == "implicit":
         value = _soft_value_implicit(problem, reward, tol, int(max_iter))
     else:
         if num_iter is None:
             num_iter = int(np.ceil(np.log(tol) / np.log(max(problem.gamma, 1e-12))))
-        if int(num_iter) < 1:
-            raise ValueError(f"num_iter must be >= 1; got {num_iter}")
+        check_int("num_iter", num_iter)
 
         def sweep(v, _):
             return _soft_backup(problem, reward, v), None

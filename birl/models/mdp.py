@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from birl._validate import check_int
 from birl.models.problem import Problem
 
 __all__ = [
@@ -174,10 +175,8 @@ def policy_iteration(
     n, k = problem.num_states, problem.num_actions
     if policy is None:
         policy = jnp.zeros(n, dtype=jnp.int32)
-    max_iter = 10 * (n + k) if max_iter is None else int(max_iter)
-    patience = n + k if patience is None else int(patience)
-    if max_iter < 1 or patience < 1:
-        raise ValueError(f"max_iter and patience must be >= 1; got {max_iter} and {patience}")
+    max_iter = 10 * (n + k) if max_iter is None else check_int("max_iter", max_iter)
+    patience = n + k if patience is None else check_int("patience", patience)
     base_tol = improvement_tolerance(reward.dtype) if tol is None else float(tol)
     if not base_tol >= 0:
         raise ValueError(f"tol must be a number >= 0; got {tol}")

@@ -25,6 +25,8 @@ import numpy as np
 from jax.scipy.special import logsumexp
 from scipy.special import logsumexp as np_logsumexp
 
+from birl._validate import check_int
+
 __all__ = ["ActionSpace", "Problem"]
 
 _ROW_SUM_TOL = 1e-4
@@ -117,12 +119,9 @@ class ActionSpace:
         On a circle the grid is ``low + width · k / num`` (no duplicate end point); on an
         interval it is ``linspace(low, high, num)`` (both end points included).
         """
-        if isinstance(num, bool | np.bool_) or not isinstance(num, int | np.integer):
-            if not (isinstance(num, float | np.floating) and float(num).is_integer()):
-                raise TypeError(f"number of candidates must be an integer >= 1; got {num!r}")
-        if int(num) < 1:
-            raise ValueError(f"number of candidates must be >= 1, got {num}")
-        num = int(num)
+        if isinstance(num, float | np.floating) and float(num).is_integer():
+            num = int(num)  # an integral float (15.0) is accepted as the integer
+        num = check_int("number of candidates", num)
         if self.circular:
             return self.low + self.width * np.arange(num) / num
         return np.linspace(self.low, self.high, int(num))

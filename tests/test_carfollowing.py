@@ -70,7 +70,7 @@ def test_idm_params():
     lo, hi = IDMParams.bounds("m")
     assert lo.tolist() == [1.0, 0.1, 0.0, 0.1, 0.1] and hi.tolist() == [70.0, 5.0, 10.0, 5.0, 8.0]
     assert IDMParams.from_array(P.as_array()) == P
-    with pytest.raises(ValueError, match="IDM T must be positive"):
+    with pytest.raises(ValueError, match="IDM T must be a positive number; got 0.0"):
         IDMParams(v0=30.0, T=0.0, s0=2.0, a=1.0, b=1.5)
     with pytest.raises(ValueError, match="units must be 'm' or 'ft'"):
         IDMParams.default("km")
@@ -89,7 +89,7 @@ def test_rollout_holds_actions_and_clips():
     v1 = 10 + A_MAX_M * 1.0
     assert v[0, 10] == pytest.approx(v1) and y[0, 10] == pytest.approx(10 + 0.5 * A_MAX_M)
     assert v[0, 24] == pytest.approx(v1 - 1.4)
-    with pytest.raises(ValueError, match="hold and num_frames"):
+    with pytest.raises(ValueError, match="hold must be an integer >= 1; got 0"):
         rollout(ctl, [0.0], [1.0], 5, hold=0)
 
 
@@ -264,7 +264,7 @@ def test_multi_start_calibration_keeps_the_best_start_inside_the_box():
     # Latin hypercube: the 4 drawn starts fall in 4 different quarters of each coordinate
     strata = np.floor((pts[1:] - lo) / (hi - lo) * 4)
     assert all(len(set(strata[:, j])) == 4 for j in range(5))
-    with pytest.raises(ValueError, match="num_starts must be >= 1"):
+    with pytest.raises(ValueError, match="num_starts must be an integer >= 1; got 0"):
         idm_starts(pts[0], lo, hi, 0)
 
 

@@ -167,7 +167,7 @@ def test_risk_rule_variants_and_errors():
     ]
     with pytest.raises(ValueError, match="require must be 'both' or 'either'; got 'all'"):
         RiskRule(require="all")
-    with pytest.raises(ValueError, match="window_s must be positive"):
+    with pytest.raises(ValueError, match="window_s must be a positive number; got 0"):
         RiskRule(window_s=0)
     with pytest.raises(ValueError, match=r"must be 1-D of one length; got \(31,\), \(30,\)"):
         risk_verdict(t, np.zeros(30), t, t, RiskRule())

@@ -84,7 +84,7 @@ def test_missing_sumo_names_the_extra(monkeypatch):
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        (dict(minutes=0), "minutes must be positive; got 0"),
+        (dict(minutes=0), "minutes must be a positive number; got 0"),
         (dict(seed=-1), "seed must be an integer >= 0; got -1"),
         (dict(seed=1.5), "seed must be an integer >= 0; got 1.5"),
         (dict(warmup_s=-1), r"warmup_s must be >= 0 \(s\); got -1"),
@@ -101,7 +101,7 @@ def test_simulate_rejects_bad_arguments(kwargs, match, tmp_path):
 
 
 def test_config_and_driver_validation():
-    with pytest.raises(ValueError, match="ramp_vph must be positive; got 0"):
+    with pytest.raises(ValueError, match="ramp_vph must be a positive number; got 0"):
         I80SimConfig(ramp_vph=0)
     with pytest.raises(ValueError, match=r"go_s must be a range 0 < low <= high; got \(5, 1\)"):
         I80SimConfig(go_s=(5, 1))

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from birl._validate import check_positive
 from birl.domains.idm import A_MAX_M, Binning, FollowEpisode, kinematic_step
 from birl.models import ActionSpace, Demonstrations, MonteCarloTransitionModel
 from birl.models.host_mdp import host_policy_iteration
@@ -107,9 +108,7 @@ class BinnedKinematicSimulator:
                 f"{self.speed.shape}"
             )
         self.pairs = tuple((int(d), int(w), float(s)) for d, w, s in pairs)
-        if not float(dt) > 0:
-            raise ValueError(f"dt must be positive (s); got {dt}")
-        self.dt = float(dt)
+        self.dt = check_positive("dt", dt)
         acc = np.zeros((len(self.points), len(self.pairs))) if other_accel is None else other_accel
         self.other_accel = np.asarray(acc, dtype=float).reshape(len(self.points), len(self.pairs))
         self.speed_var = speed_var

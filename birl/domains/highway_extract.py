@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from birl._validate import check_positive
 from birl.domains.ngsim import FRAME_S
 
 __all__ = [
@@ -108,8 +109,7 @@ class RiskRule:
     """``"speed"``: ``ΔV_A/Δt`` over the window; ``"column"``: mean of A's acceleration."""
 
     def __post_init__(self):
-        if not self.window_s > 0:
-            raise ValueError(f"window_s must be positive (s); got {self.window_s}")
+        check_positive("window_s", self.window_s)
         if self.require not in ("both", "either"):
             raise ValueError(f"require must be 'both' or 'either'; got {self.require!r}")
         if self.mean_acceleration not in ("speed", "column"):

@@ -70,6 +70,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from birl._validate import check_int, check_positive
 from birl.domains.ngsim import write_ngsim
 
 __all__ = [
@@ -164,8 +165,7 @@ class I80SimConfig:
         for name in ("mainline_vph_per_lane", "ramp_vph", "upstream_m", "downstream_m",
                      "bottleneck_m", "speed_limit_mps", "ramp_speed_mps", "aux_speed_mps",
                      "trigger_m"):  # fmt: skip
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive; got {getattr(self, name)}")
+            check_positive(name, getattr(self, name), allow_inf=True)
         for name in ("go_speed_mps", "stop_speed_mps", "go_s", "stop_s"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
@@ -397,10 +397,8 @@ def simulate_i80(
     >>> res.merges, res.vehicles_per_15min  # doctest: +SKIP
     """
     t0 = time.perf_counter()
-    if not minutes > 0:
-        raise ValueError(f"minutes must be positive; got {minutes}")
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ValueError(f"seed must be an integer >= 0; got {seed!r}")
+    check_positive("minutes", minutes)
+    check_int("seed", seed, 0)
     if not warmup_s >= 0:
         raise ValueError(f"warmup_s must be >= 0 (s); got {warmup_s}")
     out = Path(out)

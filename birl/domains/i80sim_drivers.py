@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from birl._validate import check_positive
+
 M_TO_FT = 1.0 / 0.3048
 SECTION_FT = 1650.0
 AUX_LANE_FT = 700.0
@@ -65,8 +67,8 @@ class DriverType:
             raise ValueError(f"vclass must be one of {sorted(_NGSIM_CLASS)}; got {self.vclass!r}")
         if not 0 < self.probability <= 1:
             raise ValueError(f"probability must be in (0, 1]; got {self.probability}")
-        if min(self.length, self.width, self.tau, self.accel, self.decel) <= 0:
-            raise ValueError(f"{self.name}: length, width, tau, accel, decel must be positive")
+        for name in ("length", "width", "tau", "accel", "decel"):
+            check_positive(f"{self.name}: {name}", getattr(self, name), allow_inf=True)
         if not 0 <= self.sigma <= 1 or min(self.gap_closing_accel, self.forced_merge_headway_s) < 0:
             raise ValueError(f"{self.name}: need sigma in [0, 1], gap_closing_accel >= 0 and "
                              "forced_merge_headway_s >= 0")  # fmt: skip

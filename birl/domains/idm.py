@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from birl._validate import check_int, check_positive
 from birl.domains.binning import BehaviourCloning, Binning
 
 __all__ = [
@@ -124,8 +125,7 @@ class IDMParams:
 
     def __post_init__(self):
         for name in ("v0", "T", "a", "b", "delta"):
-            if not float(getattr(self, name)) > 0:
-                raise ValueError(f"IDM {name} must be positive; got {getattr(self, name)}")
+            check_positive(f"IDM {name}", getattr(self, name), allow_inf=True)
         if not float(self.s0) >= 0:
             raise ValueError(f"IDM s0 must be >= 0; got {self.s0}")
 
@@ -289,8 +289,8 @@ def rollout(
     y0, v0 = np.atleast_1d(np.asarray(y0, float)), np.atleast_1d(np.asarray(v0, float))
     if y0.shape != v0.shape or y0.ndim != 1:
         raise ValueError(f"y0 and v0 must be 1-D of one shape; got {y0.shape}, {v0.shape}")
-    if int(hold) < 1 or int(num_frames) < 1:
-        raise ValueError(f"hold and num_frames must be >= 1; got {hold}, {num_frames}")
+    check_int("hold", hold)
+    check_int("num_frames", num_frames)
     n, e = int(num_frames), len(y0)
     y, v, acc = np.empty((e, n)), np.empty((e, n)), np.zeros((e, n))
     y[:, 0], v[:, 0] = y0, v0
@@ -404,9 +404,7 @@ def _simulate_idm(x, stacked, dt, hold, a_bounds, delta):
 def idm_starts(x0, lo, hi, num_starts: int, seed: int = 0) -> np.ndarray:
     """``num_starts`` starting points (num_starts, 5) in the box ``[lo, hi]``: ``x0`` first,
     then a seeded Latin hypercube (one draw per stratum of each coordinate)."""
-    n = int(num_starts)
-    if n < 1:
-        raise ValueError(f"num_starts must be >= 1; got {num_starts}")
+    n = check_int("num_starts", num_starts)
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     inner = lambda x: np.clip(x, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))  # noqa: E731
     out = [inner(np.asarray(x0, float))]

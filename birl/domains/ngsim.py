@@ -77,6 +77,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from birl._validate import check_int
 from birl.domains.ngsim_format import (  # noqa: F401  (the format's names, re-exported)
     _FREEWAYS,
     _SESSION_GAP_MS,
@@ -409,8 +410,7 @@ def read_ngsim(
     """
     path = Path(path)
     source = path.name
-    if chunk_bytes < 1:
-        raise ValueError(f"chunk_bytes must be positive; got {chunk_bytes}")
+    check_int("chunk_bytes", chunk_bytes)
     window = None if period is None else _parse_period(period)
     report = _Report(source, strict)
     parts: list[pd.DataFrame] = []

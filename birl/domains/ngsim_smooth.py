@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from birl._validate import check_positive
 from birl.domains.ngsim_format import A_CLIP_FT, FRAME_S, _codes
 
 __all__ = ["smooth_kinematics"]
@@ -112,8 +113,10 @@ def smooth_kinematics(
     missing = [c for c in ("vehicle_id", "frame_id", position) if c not in df]
     if missing:
         raise ValueError(f"smooth_kinematics needs columns {missing}; got {list(df.columns)}")
-    if min(width_x, width_v, width_a, window_s, frame_s) <= 0 or a_max <= 0:
-        raise ValueError("smoothing widths, window_s, frame_s and a_max must be positive")
+    widths = dict(width_x=width_x, width_v=width_v, width_a=width_a, window_s=window_s,
+                  frame_s=frame_s, a_max=a_max)  # fmt: skip
+    for name, value in widths.items():
+        check_positive(name, value, allow_inf=True)
     keys = [c for c in ("location", "session", "vehicle_id") if c in df]
     order = np.lexsort([_codes(df[c]) for c in reversed([*keys, "frame_id"])])
     ordered = bool(np.all(order == np.arange(len(df))))

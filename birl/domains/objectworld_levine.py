@@ -66,10 +66,6 @@ ACTIONS = ("stay", "+x", "-x", "+y", "-y")
 MOVES = np.array([(0, 0), (1, 0), (-1, 0), (0, 1), (0, -1)])
 
 
-def _int_at_least(name: str, value, low: int) -> None:
-    check_int(name, value, low)
-
-
 @dataclass(frozen=True, kw_only=True)
 class LevineConfig:
     """Everything that defines a Levine Object-World instance except the placement seed."""
@@ -92,10 +88,10 @@ class LevineConfig:
     """Default trajectory length."""
 
     def __post_init__(self):
-        _int_at_least("n", self.n, 2)
-        _int_at_least("num_colours", self.num_colours, 2)
-        _int_at_least("num_trajectories", self.num_trajectories, 1)
-        _int_at_least("length", self.length, 1)
+        check_int("n", self.n, 2)
+        check_int("num_colours", self.num_colours, 2)
+        check_int("num_trajectories", self.num_trajectories, 1)
+        check_int("length", self.length, 1)
         if not 0.0 <= self.determinism <= 1.0:
             raise ValueError(f"determinism must lie in [0, 1]; got {self.determinism!r}")
         if not 0.0 < self.placement_prob <= 1.0:
@@ -274,8 +270,8 @@ class LevineWorld:
         cfg = self.config
         num = cfg.num_trajectories if num_trajectories is None else num_trajectories
         length = cfg.length if length is None else length
-        _int_at_least("num_trajectories", num, 1)
-        _int_at_least("length", length, 1)
+        check_int("num_trajectories", num, 1)
+        check_int("length", length, 1)
         rng = rng_from_key(rng_key)
         states = np.empty((num, length), dtype=np.int64)
         actions = np.empty((num, length), dtype=np.int64)
@@ -349,7 +345,7 @@ def build_levine(cfg: LevineConfig, *, seed: int = 0, objects=None) -> LevineWor
     """Build a :class:`LevineWorld` from a configuration (see :func:`levine`)."""
     if not isinstance(cfg, LevineConfig):
         raise TypeError(f"cfg must be a LevineConfig; got {type(cfg).__name__}")
-    _int_at_least("seed", seed, 0)
+    check_int("seed", seed, 0)
     if objects is None:
         objects = _place(cfg, np.random.default_rng(np.random.SeedSequence(int(seed))))
     else:

@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.special import ndtr
 
-from birl._validate import check_int
+from birl._validate import check_int, check_positive
 from birl.domains.objectworld_grid import (
     METRICS,
     check_objects,
@@ -98,10 +98,6 @@ SETTINGS: dict[int, ThesisSetting] = {
 }
 
 
-def _int_at_least(name: str, value, low: int) -> None:
-    check_int(name, value, low)
-
-
 @dataclass(frozen=True, kw_only=True)
 class ThesisConfig:
     """Everything that defines a thesis Object-World instance except the placement seed."""
@@ -138,22 +134,21 @@ class ThesisConfig:
     """The table setting the defaults came from, if any."""
 
     def __post_init__(self):
-        _int_at_least("n", self.n, 2)
-        _int_at_least("num_colour1", self.num_colour1, 1)
-        _int_at_least("num_colour2", self.num_colour2, 0)
-        _int_at_least("num_distractors", self.num_distractors, 0)
-        _int_at_least("num_trajectories", self.num_trajectories, 1)
-        _int_at_least("length", self.length, 1)
-        _int_at_least("num_candidates", self.num_candidates, 1)
-        _int_at_least("num_samples", self.num_samples, 1)
+        check_int("n", self.n, 2)
+        check_int("num_colour1", self.num_colour1, 1)
+        check_int("num_colour2", self.num_colour2, 0)
+        check_int("num_distractors", self.num_distractors, 0)
+        check_int("num_trajectories", self.num_trajectories, 1)
+        check_int("length", self.length, 1)
+        check_int("num_candidates", self.num_candidates, 1)
+        check_int("num_samples", self.num_samples, 1)
         total = self.num_objects
         if total > self.n**2:
             raise ValueError(
                 f"{total} objects do not fit on distinct cells of a {self.n}x{self.n} grid "
                 f"({self.n**2} cells); use fewer objects or a larger n"
             )
-        if not (math.isfinite(self.sigma) and self.sigma > 0):
-            raise ValueError(f"sigma must be a positive number; got {self.sigma!r}")
+        check_positive("sigma", self.sigma)
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must lie in [0, 1); got {self.gamma!r}")
         if not 0.0 <= self.move_prob <= 1.0:
@@ -366,8 +361,8 @@ class ThesisWorld:
         cfg = self.config
         num = cfg.num_trajectories if num_trajectories is None else num_trajectories
         length = cfg.length if length is None else length
-        _int_at_least("num_trajectories", num, 1)
-        _int_at_least("length", length, 1)
+        check_int("num_trajectories", num, 1)
+        check_int("length", length, 1)
         rng = rng_from_key(rng_key)
         space = self.problem.action_space
         states = np.empty((num, length), dtype=np.int64)
@@ -503,7 +498,7 @@ def build_thesis(cfg: ThesisConfig, *, seed: int = 0, objects=None) -> ThesisWor
     """
     if not isinstance(cfg, ThesisConfig):
         raise TypeError(f"cfg must be a ThesisConfig; got {type(cfg).__name__}")
-    _int_at_least("seed", seed, 0)
+    check_int("seed", seed, 0)
     place_seq, mc_seq = np.random.SeedSequence(int(seed)).spawn(2)
     if objects is None:
         objects = _place(cfg, np.random.default_rng(place_seq))

@@ -28,6 +28,7 @@ import math
 import jax
 import numpy as np
 
+from birl._validate import check_int
 from birl.inference.random_walk import random_walk_candidates
 from birl.models import Demonstrations, MonteCarloTransitionModel, Problem
 
@@ -76,9 +77,8 @@ def walk_candidate_means(
     space = problem.action_space
     if space is None:
         raise ValueError("walk candidates need a continuous-action problem (Problem.continuous)")
-    for name, v in (("walk_refinement", walk_refinement), ("walk_steps", walk_steps)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ValueError(f"{name} must be an integer >= 1; got {v!r}")
+    walk_refinement = check_int("walk_refinement", walk_refinement)
+    walk_steps = check_int("walk_steps", walk_steps)
     k = problem.num_actions
     sites = walk_refinement * k
     step = space.width / sites

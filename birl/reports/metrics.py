@@ -28,6 +28,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from birl._validate import check_int
 from birl.models import Problem, policy_iteration
 from birl.models.host_mdp import policy_values
 
@@ -356,8 +357,7 @@ def policy_trajectory(
     n = problem.num_states
     if not (isinstance(start, int | np.integer) and 0 <= int(start) < n):
         raise ValueError(f"start must be a state index in [0, {n}); got {start!r}")
-    if not (isinstance(length, int | np.integer) and int(length) >= 0):
-        raise ValueError(f"length must be a non-negative integer; got {length!r}")
+    check_int("length", length, 0)
     if simulator is not None and not problem.is_continuous:
         raise ValueError(
             "a simulator steps real actions drawn from candidate distributions, but this "

@@ -13,7 +13,7 @@ STAMP := $(VENV)/.birl-installed
 .PHONY: setup demo test test-all bench lint notebooks clean
 
 # docstring examples run by `make test`, but for these slow (> 4 s each) modules
-SLOW_DOCTESTS := --ignore=birl/inference/nuts.py --ignore=birl/inference/trpo.py \
+SLOW_DOCTESTS := --ignore=birl/inference/nuts.py --ignore=birl/inference/solvers/trpo.py \
 	--ignore=birl/experiments/converge.py
 
 $(STAMP): pyproject.toml
@@ -43,6 +43,7 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/policywalk.py
 	$(BIN)/python benchmarks/ile_quick.py
 	$(BIN)/python benchmarks/trpo.py
+	$(BIN)/python benchmarks/trpo_jacobian.py
 	$(BIN)/python benchmarks/highway_loader.py
 	$(BIN)/python benchmarks/highway.py
 	$(BIN)/python benchmarks/sweep.py

@@ -36,9 +36,13 @@ import numpy as np  # noqa: E402
 
 from birl.domains import objectworld  # noqa: E402
 from birl.inference.delayed_acceptance import delayed_acceptance  # noqa: E402
-from birl.inference.trpo import TRPOConfig, TRPOSolver  # noqa: E402
-from birl.inference.trpo_kernel import num_parameters, policy_inputs, policy_means  # noqa: E402
-from birl.inference.trpo_transition import thesis_policy_transition  # noqa: E402
+from birl.inference.solvers.trpo import TRPOConfig, TRPOSolver  # noqa: E402
+from birl.inference.solvers.trpo_policy import (  # noqa: E402
+    num_parameters,
+    policy_inputs,
+    policy_means,
+)
+from birl.inference.solvers.trpo_transition import thesis_policy_transition  # noqa: E402
 from birl.models import birl_model, log_likelihood, policy_iteration  # noqa: E402
 
 #: The solver as the former chain ran it: lifted start, single-path rollouts, Monte Carlo T_π.
@@ -64,7 +68,7 @@ def likelihood_noise(world, demos, *, solves):
     n_params = num_parameters(policy_inputs(problem, LEGACY).shape[1], LEGACY.hidden_sizes)
     before = [
         ll(_q(problem, r, np.asarray(legacy.resolve_on_host(problem, False, np.zeros(n_params),
-                                                             r, seed)[1], float)))
+                                                             r, seed).policy_transition, float)))
         for seed in range(solves)
     ]  # fmt: skip
     solver = TRPOSolver(world.simulator, config=TRPOConfig(init_policy="random", memo_size=0))

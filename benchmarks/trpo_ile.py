@@ -30,8 +30,8 @@ from numpyro.infer import MCMC  # noqa: E402
 
 from birl.domains import objectworld  # noqa: E402
 from birl.inference import DelayedAcceptance, ExactSolver, PolicyWalk  # noqa: E402
-from birl.inference.trpo import TRPOConfig, TRPOSolver  # noqa: E402
-from birl.inference.trpo_kernel import trpo_policy_value  # noqa: E402
+from birl.inference.solvers.trpo import TRPOConfig, TRPOSolver  # noqa: E402
+from birl.inference.solvers.trpo_policy import trpo_policy_value  # noqa: E402
 from birl.models import birl_model  # noqa: E402
 from birl.reports import ile, policy_value  # noqa: E402
 from birl.reports.metrics import optimal_policy  # noqa: E402

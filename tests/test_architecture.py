@@ -26,7 +26,7 @@ ALLOWED = {
     "inference": {"models"},
     "reports": {"models", "inference"},
 }
-TORCH_MODULES = {"birl.inference.trpo_optim"}
+TORCH_MODULES = {"birl.inference.solvers.trpo_optim"}
 MAX_LINES = 600
 
 

@@ -145,11 +145,11 @@ def test_without_extras_the_core_runs_and_names_the_extra(tmp_path):
         else:
             raise AssertionError("birl-trpo offered without torch")
         try:
-            import birl.inference.trpo
+            import birl.inference.solvers.trpo
         except birl.MissingExtraError as err:
             assert err.extra == "trpo" and "pip install 'birl[trpo]'" in str(err), err
         else:
-            raise AssertionError("birl.inference.trpo imported without torch")
+            raise AssertionError("birl.inference.solvers.trpo imported without torch")
         try:
             run_experiment(settings="1", trials=1, methods="zero", out={str(tmp_path / "a")!r},
                            workers=1, progress=False)

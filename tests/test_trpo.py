@@ -10,8 +10,8 @@ import torch
 from numpyro.infer import MCMC
 
 from birl.inference import PolicyWalk, random_walk_candidates
-from birl.inference import trpo_kernel as tk
-from birl.inference.trpo import (
+from birl.inference.solvers import trpo_cache as tc
+from birl.inference.solvers.trpo import (
     TRPOConfig,
     TRPODivergenceError,
     TRPOPolicyState,
@@ -26,17 +26,19 @@ from birl.inference.trpo import (
     trpo_solve,
     trpo_step,
 )
-from birl.inference.trpo_kernel import (
+from birl.inference.solvers.trpo_cache import (
     coupled_rows,
     estimate_rows,
+    rank_one_update,
+    refresh_values,
+    walk_columns,
+)
+from birl.inference.solvers.trpo_config import walk_reach
+from birl.inference.solvers.trpo_policy import (
     mlp_forward,
     num_parameters,
     policy_inputs,
     policy_means,
-    rank_one_update,
-    refresh_values,
-    walk_columns,
-    walk_reach,
 )
 from birl.models import (
     ActionSpace,
@@ -445,13 +447,13 @@ def test_improvement_targets_pick_the_best_candidate_where_it_leads(small):
     # make lifted candidate 3 lead by 1 at state 5, and nothing lead anywhere else
     future = jnp.full_like(st.future, -10.0).at[5, 3].set(st.value[5] - r[5] + 1.0)
     forced = st._replace(future=future, walk_future=jnp.full_like(st.walk_future, -10.0))
-    targets = np.asarray(tk.improvement_targets(problem, forced, r, cfg))
+    targets = np.asarray(tc.improvement_targets(problem, forced, r, cfg))
     assert np.isnan(np.delete(targets, 5)).all()
     assert targets[5] == pytest.approx(float(problem.means[3]))
     # a random-walk site leading by more wins over the lifted one: its mean is start + h·o
     c = 0  # offset −r
     walk = forced.walk_future.at[5, c].set(st.value[5] - r[5] + 2.0)
-    targets = np.asarray(tk.improvement_targets(problem, forced._replace(walk_future=walk), r, cfg))
+    targets = np.asarray(tc.improvement_targets(problem, forced._replace(walk_future=walk), r, cfg))
     expected = problem.action_space.wrap(
         float(st.walk_start[5]) - cfg.walk_step_size * walk_reach(cfg.walk_steps)
     )

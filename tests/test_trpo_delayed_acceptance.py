@@ -12,7 +12,7 @@ from numpyro.infer.util import log_density
 from birl.domains import objectworld
 from birl.inference.delayed_acceptance import DAInfo, DelayedAcceptance, delayed_acceptance
 from birl.inference.enumerate import enumerate_posterior
-from birl.inference.trpo import TRPOConfig, TRPOSolver
+from birl.inference.solvers.trpo import TRPOConfig, TRPOSolver
 from birl.models import birl_model
 from birl.models.mdp import optimal_q
 

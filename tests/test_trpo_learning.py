@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from birl.domains import objectworld
-from birl.inference.trpo import TRPOConfig, TRPOSolver, trpo_policy_value, trpo_solve
-from birl.inference.trpo_kernel import policy_means
-from birl.inference.trpo_transition import thesis_policy_transition
+from birl.inference.solvers.trpo import TRPOConfig, TRPOSolver, trpo_policy_value, trpo_solve
+from birl.inference.solvers.trpo_policy import policy_means
+from birl.inference.solvers.trpo_transition import thesis_policy_transition
 from birl.models import policy_iteration
 
 sys.path.insert(0, str(Path(__file__).parent))

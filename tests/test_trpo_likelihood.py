@@ -10,10 +10,10 @@ import pytest
 from birl.domains import objectworld
 from birl.domains import objectworld_thesis as ot
 from birl.domains.objectworld_thesis import simulate
-from birl.inference import trpo_transition as tt
-from birl.inference.trpo import TRPOConfig, TRPOSolver
-from birl.inference.trpo_kernel import estimate_rows
-from birl.inference.trpo_transition import (
+from birl.inference.solvers import trpo_transition as tt
+from birl.inference.solvers.trpo import TRPOConfig, TRPOSolver
+from birl.inference.solvers.trpo_cache import estimate_rows
+from birl.inference.solvers.trpo_transition import (
     closed_form_policy_transition,
     thesis_policy_transition,
 )

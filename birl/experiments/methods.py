@@ -242,14 +242,14 @@ def _trpo_solver(world, trpo_config):
     """
     if isinstance(world, ThesisWorld):
         return _thesis_trpo_solver(world.config, trpo_config)
-    from birl.inference.trpo import TRPOConfig, TRPOSolver
+    from birl.inference.solvers.trpo import TRPOConfig, TRPOSolver
 
     return TRPOSolver(world.simulator, config=TRPOConfig() if trpo_config is None else trpo_config)
 
 
 @functools.lru_cache(maxsize=8)
 def _thesis_trpo_solver(world_config, trpo_config):
-    from birl.inference.trpo import TRPOConfig, TRPOSolver
+    from birl.inference.solvers.trpo import TRPOConfig, TRPOSolver
 
     simulator = functools.partial(simulate, world_config)
     return TRPOSolver(simulator, config=TRPOConfig() if trpo_config is None else trpo_config)
@@ -341,16 +341,16 @@ class Method:
 def _trpo_available() -> str | None:
     """``None`` if the TRPO solver imports, else why not."""
     try:
-        importlib.import_module("birl.inference.trpo")
+        importlib.import_module("birl.inference.solvers.trpo")
     except Exception as err:  # torch missing or broken: the method is simply not offered
-        return f"birl.inference.trpo does not import ({type(err).__name__}: {err})"
+        return f"birl.inference.solvers.trpo does not import ({type(err).__name__}: {err})"
     return None
 
 
 def _quick_trpo_config():
     """TRPO settings of the ``birl-trpo`` row: the solver's defaults (``resolve="scratch"``:
     ``Q_TRPO(R)`` a function of the reward; the lifted cold start, the vine batch)."""
-    from birl.inference.trpo_config import TRPOConfig
+    from birl.inference.solvers.trpo_config import TRPOConfig
 
     return TRPOConfig()
 

@@ -4,7 +4,7 @@ acceptance.
 The chain targets the lattice posterior ``p(R) Π_i p(a_i | s_i; α Q_TRPO(R))``, where
 ``Q_TRPO(R)`` is the Q of the Gaussian policy a TRPO solve finds for ``R`` from an
 ``R``-dependent start with random numbers fixed for the whole chain
-(:class:`birl.inference.trpo.TRPOSolver`, ``resolve="scratch"``), so the likelihood is a
+(:class:`birl.inference.solvers.trpo.TRPOSolver`, ``resolve="scratch"``), so the likelihood is a
 function of the reward alone. Each proposal is screened by the exact lifted solver's
 posterior and a TRPO solve runs only for the proposals that pass, with the second-stage ratio
 that keeps the TRPO posterior invariant (:class:`birl.inference.DelayedAcceptance`,
@@ -38,8 +38,8 @@ __all__ = ["trpo_trial"]
 
 def _trpo_policy_ile(world, solver, problem, reward_mean, seed: int) -> dict:
     """ILE (p = 1, 2) of the TRPO policy for ``reward_mean`` under the true reward."""
-    from birl.inference.trpo_kernel import policy_means, trpo_policy_value
-    from birl.inference.trpo_transition import thesis_policy_transition
+    from birl.inference.solvers.trpo_policy import policy_means, trpo_policy_value
+    from birl.inference.solvers.trpo_transition import thesis_policy_transition
 
     result = solver.solve(problem, np.asarray(reward_mean, dtype=np.float64), seed=seed)
     means, std = policy_means(problem, result.params, solver.config)

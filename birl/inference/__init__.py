@@ -1,7 +1,6 @@
 """Solvers and the PolicyWalk MCMC kernel."""
 
 from birl.inference.convergence import ess_bulk, rank_normalised_rhat, summarise_convergence
-from birl.inference.exact import ExactPolicyState, ExactSolver, SolveInfo
 from birl.inference.nuts import NUTSRun, differentiable_q, nuts_model, run_nuts
 from birl.inference.policywalk import (
     PolicyWalk,
@@ -12,14 +11,23 @@ from birl.inference.policywalk import (
     policywalk_step,
 )
 from birl.inference.random_walk import expected_range, random_walk_candidates
+from birl.inference.solvers import (
+    ExactPolicyState,
+    ExactSolver,
+    PolicySolver,
+    ShiftSolver,
+    SolveInfo,
+)
 
 __all__ = [
     "ExactPolicyState",
     "ExactSolver",
     "NUTSRun",
+    "PolicySolver",
     "PolicyWalk",
     "PolicyWalkInfo",
     "PolicyWalkState",
+    "ShiftSolver",
     "SolveInfo",
     "differentiable_q",
     "dual_averaging",
@@ -36,9 +44,9 @@ __all__ = [
 
 
 def __getattr__(name):
-    # TRPO lives in its own module, the only one that imports torch.
+    # The TRPO solver needs torch (its optimiser imports it): loaded on first access only.
     if name in ("TRPOSolver", "TRPOConfig"):
-        from birl.inference import trpo
+        from birl.inference.solvers import trpo
 
         return getattr(trpo, name)
     raise AttributeError(f"module 'birl.inference' has no attribute {name!r}")

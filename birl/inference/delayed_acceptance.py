@@ -51,7 +51,7 @@ from numpyro.distributions import constraints
 from numpyro.infer.mcmc import MCMCKernel
 from numpyro.infer.util import log_density
 
-from birl.inference.exact import ExactSolver
+from birl.inference.solvers.exact import ExactSolver
 from birl.models.problem import Problem
 
 __all__ = ["DAInfo", "DAState", "DelayedAcceptance", "delayed_acceptance"]

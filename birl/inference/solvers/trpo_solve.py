@@ -2,8 +2,9 @@
 
 The batch (vine or single path), the advantages and the loop of TRPO iterations, with the
 cold solve's std floor and the warm solve's early stop; the step itself is
-:func:`birl.inference.trpo_optim.trpo_step`. See :mod:`birl.inference.trpo` for the solver
-object and :class:`~birl.inference.trpo_config.TRPOConfig` for the settings.
+:func:`birl.inference.solvers.trpo_optim.trpo_step`; the batches are
+:mod:`birl.inference.solvers.trpo_rollout`'s. See :mod:`birl.inference.solvers.trpo` for the
+solver object and :class:`~birl.inference.solvers.trpo_config.TRPOConfig` for the settings.
 """
 
 from __future__ import annotations
@@ -16,9 +17,9 @@ from typing import NamedTuple
 import numpy as np
 
 from birl import require_extra
-from birl.inference import trpo_kernel as tk
-from birl.inference.trpo_kernel import TRPOConfig
-from birl.inference.trpo_optim import (
+from birl.inference.solvers.trpo_cache import estimate_rows
+from birl.inference.solvers.trpo_config import TRPOConfig
+from birl.inference.solvers.trpo_optim import (
     _activation,
     _Critic,
     _diverged,
@@ -31,6 +32,13 @@ from birl.inference.trpo_optim import (
     torch,
     trpo_step,
 )
+from birl.inference.solvers.trpo_policy import (
+    action_scale,
+    mlp_forward,
+    num_parameters,
+    policy_inputs,
+)
+from birl.inference.solvers.trpo_rollout import gae, rollouts, vine_batch
 from birl.models.problem import Problem
 
 require_extra("the TRPO solver (solver='trpo', method birl-trpo)", ("torch",), "trpo")
@@ -111,11 +119,11 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
         ``config.improve_fit_iterations`` minimum-norm Gauss–Newton steps from ``params``, to
         ``targets`` where they are finite and held at its current value elsewhere (NaN
         entries), then the TRPO iterations run (see :func:`_improve` and
-        :func:`birl.inference.trpo_kernel.improvement_targets`). A warm solve stops early
+        :func:`birl.inference.solvers.trpo_cache.improvement_targets`). A warm solve stops early
         once an iteration gains less than ``config.warm_tol`` in mean ``V^π``.
     policy_transition : callable ``(means (S,), std) -> T_π (S, S)``, optional
         The Gaussian policy's transition in closed form (action units, e.g.
-        :func:`birl.inference.trpo_transition.thesis_policy_transition`): the advantages'
+        :func:`birl.inference.solvers.trpo_transition.thesis_policy_transition`): the advantages'
         ``V^π`` is then exact; else ``T_π`` is estimated by ``config.policy_samples``
         simulator draws per state.
 
@@ -141,10 +149,10 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
             "NaN or infinite entries"
         )
     gamma = problem.gamma if config.discount is None else config.discount
-    x = torch.as_tensor(tk.policy_inputs(problem, config), dtype=torch.float64)
+    x = torch.as_tensor(policy_inputs(problem, config), dtype=torch.float64)
     rng, torch_seed = _seeds(config, seed, 0)
     gen = torch.Generator().manual_seed(torch_seed)
-    (c, w), space = tk.action_scale(problem.action_space), problem.action_space
+    (c, w), space = action_scale(problem.action_space), problem.action_space
     if params is None:
         n_iter = config.cold_iterations if iterations is None else int(iterations)
         log_std = config.init_log_std
@@ -157,7 +165,7 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
             theta = fit_means(theta, x, problem, lifted_optimal_means(problem, r), config)
     else:
         p = np.asarray(params, dtype=float)
-        n_params = tk.num_parameters(x.shape[1], config.hidden_sizes)
+        n_params = num_parameters(x.shape[1], config.hidden_sizes)
         if p.shape != (n_params,):
             raise ValueError(f"params must have shape ({n_params},); got {p.shape}")
         if not np.all(np.isfinite(p)):
@@ -179,7 +187,7 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
         if policy_transition is not None:
             t_pi = policy_transition(c + w * mean_u, w * std_u)
         else:
-            t_pi = tk.estimate_rows(simulator, space, c + w * mean_u, w * std_u, n_mc, gen)
+            t_pi = estimate_rows(simulator, space, c + w * mean_u, w * std_u, n_mc, gen)
         v = _solve(np.eye(S) - gamma * t_pi, r)
         if not np.all(np.isfinite(v)):
             raise _diverged("the policy's value V^π is not finite", it)
@@ -188,7 +196,7 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
     with _single_thread():
         for it in range(n_iter):
             with torch.no_grad():
-                mean_u = tk.mlp_forward(theta, x, config.hidden_sizes, act).numpy()
+                mean_u = mlp_forward(theta, x, config.hidden_sizes, act).numpy()
             std_u = float(torch.exp(theta[-1]))
             if early:  # V^π before the rollouts: the stop needs no batch
                 v = policy_value(mean_u, std_u, np.random.default_rng(crn), it)
@@ -199,21 +207,21 @@ def trpo_solve(problem: Problem, simulator, reward, *, config: TRPOConfig, seed:
             if config.sampling == "vine" and critic is None:
                 if not early:
                     v = policy_value(mean_u, std_u, rng, it)
-                states, u, adv = tk.vine_batch(
+                states, u, adv = vine_batch(
                     problem, simulator, r, v, mean_u, std_u, config, rng, gamma=gamma,
                     action_rows=getattr(policy_transition, "action_rows", None),
                 )  # fmt: skip
             else:
-                states, u, nxt = tk.rollouts(problem, simulator, mean_u, std_u, config, rng)
+                states, u, nxt = rollouts(problem, simulator, mean_u, std_u, config, rng)
                 if critic is not None:
                     if it == 0:  # pre-fit to the first batch's truncated Monte Carlo returns
-                        critic.fit(states, tk.gae(r[states], gamma, 1.0))
+                        critic.fit(states, gae(r[states], gamma, 1.0))
                     v = critic.values()
                     if not np.all(np.isfinite(v)):
                         raise _diverged("the critic's value is not finite", it)
                 elif not early:
                     v = policy_value(mean_u, std_u, rng, it)
-                adv = tk.gae(r[states] + gamma * v[nxt] - v[states], gamma, config.gae_lambda)
+                adv = gae(r[states] + gamma * v[nxt] - v[states], gamma, config.gae_lambda)
                 if critic is not None:
                     critic.fit(states, adv + v[states])
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from birl.inference.solvers.protocol import SolveInfo
 from birl.models.mdp import (
     improvement_tolerance,
     policy_inverse,
@@ -39,7 +40,7 @@ from birl.models.mdp import (
 )
 from birl.models.problem import Problem
 
-__all__ = ["ExactSolver", "ExactPolicyState", "ExactProposal", "SolveInfo"]
+__all__ = ["ExactSolver", "ExactPolicyState", "ExactProposal"]
 
 
 class ExactPolicyState(NamedTuple):
@@ -81,18 +82,12 @@ class ExactProposal(NamedTuple):
     """(S, S) — the state's inverse, unchanged, threaded through so XLA never copies it."""
 
 
-class SolveInfo(NamedTuple):
-    """What one proposal cost the solver."""
-
-    solver_called: jax.Array
-    """() bool — the cached policy was not optimal for the proposed reward."""
-    num_switches: jax.Array
-    """() int32 — single-state policy switches made to re-solve."""
-
-
 @dataclass(frozen=True, kw_only=True)
 class ExactSolver:
     """Exact policy solver for PolicyWalk (JAX; jit-compiled with the kernel).
+
+    Implements :class:`~birl.inference.solvers.protocol.PolicySolver` and
+    :class:`~birl.inference.solvers.protocol.ShiftSolver`.
 
     Parameters
     ----------

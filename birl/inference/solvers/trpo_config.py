@@ -1,7 +1,8 @@
 """Settings of the TRPO solver: :class:`TRPOConfig` (numpy only, no torch).
 
-The solver's maths and kernel arithmetic are in :mod:`birl.inference.trpo_kernel`, the
-optimiser in :mod:`birl.inference.trpo_optim`, the solver in :mod:`birl.inference.trpo`.
+The policy maths are in :mod:`birl.inference.solvers.trpo_policy`, the kernel cache in
+:mod:`birl.inference.solvers.trpo_cache`, the optimiser in
+:mod:`birl.inference.solvers.trpo_optim`, the solver in :mod:`birl.inference.solvers.trpo`.
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ _NUMBERS = {  # name: (low, high, brackets)
 
 @dataclass(frozen=True, kw_only=True)
 class TRPOConfig:
-    """Settings of :class:`birl.inference.trpo.TRPOSolver` (defaults as in rllab/garage).
+    """Settings of :class:`birl.inference.solvers.trpo.TRPOSolver` (defaults as in rllab/garage).
 
     Examples
     --------
@@ -194,7 +195,7 @@ class TRPOConfig:
     """How a PolicyWalk proposal ``R̃`` gets its ``Q``. ``"scratch"`` (default): ``Q_TRPO(R̃)``,
     a solve from the ``R̃``-dependent start (``init_policy``) with the chain's fixed random
     numbers, so ``Q`` is a function of ``R̃`` and the chain samples a defined posterior (see
-    :class:`birl.inference.trpo.TRPOSolver`); solves are memoised per reward. ``"warm"``:
+    :class:`birl.inference.solvers.trpo.TRPOSolver`); solves are memoised per reward. ``"warm"``:
     the cached policy is kept unless stale, else re-solved warm-started from it with fresh
     random numbers — faster, but the ``Q`` then depends on the chain's history and the chain
     has no defined target."""
@@ -235,8 +236,10 @@ class TRPOConfig:
             )
 
     @property
-    def walk_width(self) -> int:
-        """``C = 2·walk_reach(n) + 1``: the lattice sites a walk can visit around its start."""
+    def walk_sites(self) -> int:
+        """``C = 2·walk_reach(n) + 1``: the lattice sites a walk can visit around its start
+        (the kernel caches a transition row for each; ``B``, the successors kept per row, is
+        :func:`~birl.inference.solvers.trpo_cache.walk_successors`)."""
         return 2 * walk_reach(self.walk_steps) + 1
 
 

@@ -38,8 +38,8 @@ import math
 import numpy as np
 
 from birl import require_extra
-from birl.inference import trpo_kernel as tk
-from birl.inference.trpo_kernel import TRPOConfig
+from birl.inference.solvers.trpo_config import TRPOConfig
+from birl.inference.solvers.trpo_policy import action_scale, mlp_forward
 from birl.models.problem import Problem
 
 require_extra("the TRPO solver (solver='trpo', method birl-trpo)", ("torch",), "trpo")
@@ -99,6 +99,12 @@ def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return torch.linalg.solve(torch.tensor(a), torch.tensor(b)).numpy()
 
 
+def _inverse(a: np.ndarray) -> np.ndarray:
+    """``a⁻¹`` by torch's LAPACK on one thread (the kernel state's ``(I − γT_π)⁻¹``)."""
+    with _single_thread():
+        return torch.linalg.inv(torch.tensor(a)).numpy()
+
+
 def init_params(num_features: int, config: TRPOConfig, generator, log_std=None):
     """Fresh flat parameters (float64 tensor): Glorot-uniform weights, zero biases, the output
     layer scaled by 0.01 (near-constant initial mean, as in garage/sb3), ``ℓ = log_std``
@@ -149,7 +155,8 @@ def mlp_jacobian(theta, x, hidden_sizes, activation: str = "tanh"):
 
     One forward and one backward pass over the states, vectorised (per-state gradients of
     the scalar output, layer by layer: ``∂f/∂W_l = g_l ⊗ h_{l−1}``, ``∂f/∂b_l = g_l``); the
-    last column, for ``ℓ``, is zero. ``activation`` is ``"tanh"`` or ``"relu"``.
+    last column, for ``ℓ``, is zero. ``activation`` is ``"tanh"`` or ``"relu"``. Faster than
+    ``torch.func``'s ``jacrev`` at TRPO's sizes (``benchmarks/trpo_jacobian.py``).
     """
     sizes = [x.shape[-1], *hidden_sizes, 1]
     hs, pre, off = [x], [], 0
@@ -247,11 +254,11 @@ def trpo_step(theta, x, states, u, advantages, config: TRPOConfig, *, iteration:
         logp_old = gaussian_log_prob(u, mean_old[idx], log_std_old)
 
     def surrogate(th):
-        logp = gaussian_log_prob(u, tk.mlp_forward(th, x, hs, act)[idx], th[-1])
+        logp = gaussian_log_prob(u, mlp_forward(th, x, hs, act)[idx], th[-1])
         return torch.mean(torch.exp(logp - logp_old) * advantages)
 
     def mean_kl(th):
-        return weights @ gaussian_kl(mean_old, log_std_old, tk.mlp_forward(th, x, hs, act), th[-1])
+        return weights @ gaussian_kl(mean_old, log_std_old, mlp_forward(th, x, hs, act), th[-1])
 
     with torch.no_grad():
         # ∇L at θ_old (ratios 1): mean_t Â_t ∇log π, with ∂log π/∂μ = (u − μ)/σ² through J and
@@ -291,7 +298,9 @@ def lifted_optimal_means(problem: Problem, reward) -> np.ndarray:
 
     Howard's policy iteration in numpy/torch (float64) — the algorithm of
     :func:`birl.models.policy_iteration`, rerun here because a host callback must not call
-    back into JAX.
+    back into JAX. Not :func:`birl.models.host_mdp.host_policy_iteration`: its absolute
+    tolerance and numpy's solve break ties between equally good candidates differently from
+    this relative tolerance and torch's solve, which would move the lifted start's targets.
     """
     t, r = np.asarray(problem.transition, dtype=float), np.asarray(reward, dtype=float)
     S, K = t.shape[:2]
@@ -312,7 +321,7 @@ def fit_means(theta, x, problem: Problem, targets, config: TRPOConfig):
     Loss ``mean_s 1 − cos(a_s − μ*_s)`` on a circle (blind to whole turns), ``mean_s ((a_s −
     μ*_s)/w)²`` on an interval, with ``a_s = c + w·f_θ(x̂_s)``.
     """
-    (c, w), act = tk.action_scale(problem.action_space), _activation(config)
+    (c, w), act = action_scale(problem.action_space), _activation(config)
     target = torch.as_tensor(np.asarray(targets, dtype=float))
     th = theta.detach().clone().requires_grad_(True)
     opt = torch.optim.LBFGS(
@@ -321,7 +330,7 @@ def fit_means(theta, x, problem: Problem, targets, config: TRPOConfig):
 
     def closure():
         opt.zero_grad()
-        a = c + w * tk.mlp_forward(th, x, config.hidden_sizes, act)
+        a = c + w * mlp_forward(th, x, config.hidden_sizes, act)
         if problem.action_space.circular:
             loss = torch.mean(1.0 - torch.cos(a - target))
         else:
@@ -355,7 +364,7 @@ def _improve(theta, x, problem: Problem, targets, config: TRPOConfig):
     move = np.isfinite(targets)
     if not move.any():
         return theta
-    space, (c, w) = problem.action_space, tk.action_scale(problem.action_space)
+    space, (c, w) = problem.action_space, action_scale(problem.action_space)
     hs, name, act = config.hidden_sizes, config.activation, _activation(config)
     with torch.no_grad():
         f, jac = mlp_jacobian(theta, x, hs, name)
@@ -383,7 +392,7 @@ def _improve(theta, x, problem: Problem, targets, config: TRPOConfig):
             norm, frac = float(err @ err), 1.0
             for _ in range(10):
                 cand = theta + frac * step
-                f_new = tk.mlp_forward(cand, x, hs, act)
+                f_new = mlp_forward(cand, x, hs, act)
                 if float((f_new - y) @ (f_new - y)) < norm:
                     break
                 frac *= 0.5
@@ -404,7 +413,7 @@ class _Critic:
 
     def values(self):
         with torch.no_grad():
-            return tk.mlp_forward(self.phi, self.x, self.config.hidden_sizes, self.act).numpy()
+            return mlp_forward(self.phi, self.x, self.config.hidden_sizes, self.act).numpy()
 
     def fit(self, states, targets):
         phi = self.phi.clone().requires_grad_(True)
@@ -416,7 +425,7 @@ class _Critic:
 
         def closure():
             opt.zero_grad()
-            pred = tk.mlp_forward(phi, self.x, self.config.hidden_sizes, self.act)[idx]
+            pred = mlp_forward(phi, self.x, self.config.hidden_sizes, self.act)[idx]
             loss = torch.mean((pred - y) ** 2)
             loss.backward()
             return loss

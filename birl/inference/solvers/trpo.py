@@ -1,12 +1,13 @@
-"""TRPO policy solver for PolicyWalk (PyTorch, with :mod:`~birl.inference.trpo_optim`).
+"""TRPO policy solver for PolicyWalk (PyTorch, through :mod:`~.trpo_optim`).
 
-The Gaussian MLP policy ``u ~ N(f_θ(x̂_s), exp(ℓ)²)``, ``a = wrap(c + w·u)``, its flat
-parameters, the Monte Carlo dynamics and the kernel-side arithmetic (rank-1 updates, the
-staleness check) live in :mod:`birl.inference.trpo_kernel` (numpy/JAX, no torch), the
-settings in :mod:`birl.inference.trpo_config`, the closed-form ``T_π`` in
-:mod:`birl.inference.trpo_transition`, the TRPO iteration itself (natural gradient, trust
-region, line search) in :mod:`birl.inference.trpo_optim` and one solve (:func:`trpo_solve`)
-in :mod:`birl.inference.trpo_solve`; this module holds the solver object. The simulator
+The TRPO solver is split by concern, all in :mod:`birl.inference.solvers`: the settings
+(:mod:`~.trpo_config`), the Gaussian MLP policy ``u ~ N(f_θ(x̂_s), exp(ℓ)²)``, ``a = wrap(c +
+w·u)``, its flat parameters, ``T_π`` and ``V^π`` (:mod:`~.trpo_policy`, numpy), the closed-form
+``T_π`` of the thesis world (:mod:`~.trpo_transition`), the Monte Carlo rows and the
+kernel-side cache — rank-1 updates, the staleness check (:mod:`~.trpo_cache`, numpy/JAX), the
+batches (:mod:`~.trpo_rollout`), the TRPO iteration itself — natural gradient, trust region,
+line search — in :mod:`~.trpo_optim`, the only module that imports torch, and one solve
+(:func:`trpo_solve`) in :mod:`~.trpo_solve`; this module holds the solver object. The simulator
 always receives the real action — taken modulo ``2π`` for an angle, clipped for an
 acceleration — never a candidate index.
 
@@ -27,7 +28,7 @@ from it: first a policy-improvement step — at every stale state (a cached cand
 the policy by more than ``staleness_tol`` under the proposed reward) the mean is moved to
 the best candidate's by a minimum-norm Gauss–Newton fit from ``θ`` that holds the other
 states' means (``warm_improvement``,
-:func:`birl.inference.trpo_kernel.improvement_targets`) — then at most ``warm_iterations``
+:func:`birl.inference.solvers.trpo_cache.improvement_targets`) — then at most ``warm_iterations``
 TRPO iterations, stopping early (``warm_tol``) once an iteration raises the mean of ``V^π``
 over states by less than ``warm_tol`` (each iteration's ``V^π`` replays one random stream).
 Its ``Q`` depends on the chain's history, so that chain has no defined target; the delayed
@@ -50,18 +51,13 @@ import numpy as np
 from jax import lax
 
 from birl import require_extra
-from birl.inference import trpo_kernel as tk
-from birl.inference.exact import SolveInfo
-from birl.inference.trpo_kernel import (
-    TRPOConfig,
-    TRPOPolicyState,
-    gae,
-    gaussian_policy_transition,
-    trpo_policy_value,
-)
-from birl.inference.trpo_optim import (
+from birl.inference.solvers import trpo_cache as tc
+from birl.inference.solvers.protocol import SolveInfo
+from birl.inference.solvers.trpo_cache import HostSolve, TRPOPolicyState
+from birl.inference.solvers.trpo_config import TRPOConfig, walk_reach
+from birl.inference.solvers.trpo_optim import (
     TRPODivergenceError,
-    _single_thread,
+    _inverse,
     _solve,
     conjugate_gradient,
     fisher_vector_product,
@@ -69,17 +65,25 @@ from birl.inference.trpo_optim import (
     gaussian_kl,
     init_params,
     mlp_jacobian,
-    torch,
     trpo_step,
 )
-from birl.inference.trpo_solve import IterationRecord, TRPOResult, trpo_solve
-from birl.inference.trpo_transition import closed_form_policy_transition
+from birl.inference.solvers.trpo_policy import (
+    gaussian_policy_transition,
+    num_parameters,
+    policy_inputs,
+    policy_means,
+    trpo_policy_value,
+)
+from birl.inference.solvers.trpo_rollout import gae
+from birl.inference.solvers.trpo_solve import IterationRecord, TRPOResult, trpo_solve
+from birl.inference.solvers.trpo_transition import closed_form_policy_transition
 from birl.models.problem import Problem
 
 require_extra("the TRPO solver (solver='trpo', method birl-trpo)", ("torch",), "trpo")
 
 
 __all__ = [
+    "HostSolve",
     "IterationRecord",
     "TRPOConfig",
     "TRPODivergenceError",
@@ -142,7 +146,9 @@ def _host_problem(template: Problem, arrays) -> Problem:
 # ---------------------------------------------------------------------------- the solver
 @dataclass(frozen=True, eq=False)
 class TRPOSolver:
-    """TRPO solver for PolicyWalk (see the module docstring); implements the solver protocol.
+    """TRPO solver for PolicyWalk (see the module docstring).
+
+    Implements :class:`~birl.inference.solvers.protocol.PolicySolver`.
 
     **The target.** With ``config.resolve="scratch"`` (default) a reward ``R`` is scored with
 
@@ -153,7 +159,7 @@ class TRPOSolver:
     the lifted optimum of ``R``) with every random number — initialisation, rollouts, the
     Monte Carlo ``T_π`` — drawn from generators seeded with the chain's seed (fixed when the
     chain starts, :attr:`TRPOPolicyState.seed`), and ``T_{π_R}`` in closed form where the
-    domain gives one (:mod:`birl.inference.trpo_transition`). ``Q_TRPO`` is a deterministic
+    domain gives one (:mod:`birl.inference.solvers.trpo_transition`). ``Q_TRPO`` is a deterministic
     function of ``R`` (bit for bit: :meth:`q_function`), so PolicyWalk with this solver is a
     Metropolis–Hastings chain whose stationary distribution is the lattice posterior
     ``p(R) Π_i p(a_i | s_i; α Q_TRPO(R))`` — the BIRL posterior with the TRPO policy's ``Q``
@@ -172,7 +178,7 @@ class TRPOSolver:
     config : TRPOConfig
     policy_transition : ``"auto"``, None or callable ``(means (S,), std) -> T_π (S, S)``
         The Gaussian policy's ``T_π`` in closed form. ``"auto"`` (default): the domain's, when
-        :func:`~birl.inference.trpo_transition.closed_form_policy_transition` recognises the
+        :func:`~birl.inference.solvers.trpo_transition.closed_form_policy_transition` recognises the
         simulator (the thesis Object-World), else Monte Carlo; ``None``: always Monte Carlo.
 
     Examples
@@ -239,12 +245,12 @@ class TRPOSolver:
 
     def _policy_rows(self, problem, params, seed):
         """``T_π`` of ``params``: closed form, or Monte Carlo with the seed's fixed stream."""
-        means, std = tk.policy_means(problem, params, self.config)
+        means, std = policy_means(problem, params, self.config)
         if self._transition is not None:
             return np.asarray(self._transition(means, std), float), means
         crn = np.random.SeedSequence([self.config.seed, int(seed) & 0xFFFFFFFF, 1])
         space, n_mc = problem.action_space, self.config.cache_samples
-        return tk.coupled_rows(self.simulator, space, means[:, None], [std], n_mc, crn)[:, 0], means
+        return tc.coupled_rows(self.simulator, space, means[:, None], [std], n_mc, crn)[:, 0], means
 
     def solve_from_scratch(self, problem: Problem, reward, seed: int):
         """``(params, T_π, solved)`` of ``π_R``: the policy behind ``Q_TRPO(R)`` (host side).
@@ -302,7 +308,7 @@ class TRPOSolver:
         return jax.random.randint(rng_key, (), 0, np.iinfo(np.int32).max)
 
     def resolve_on_host(self, problem: Problem, warm: bool, params, reward, seed: int,
-                        targets=None, *, width=None):  # fmt: skip
+                        targets=None, *, width=None) -> HostSolve:  # fmt: skip
         """What the kernel's host callback runs (numpy in, numpy out; deterministic in ``seed``).
 
         ``warm`` false: the policy ``π_R`` of :meth:`solve_from_scratch`. ``warm`` true
@@ -310,14 +316,14 @@ class TRPOSolver:
         improvement step towards ``targets`` if given. Then the policy's ``T_π``, ``(I −
         γT_π)⁻¹`` and — for ``resolve="warm"`` — the random-walk candidates' rows, drawn with
         common random numbers (with ``resolve="scratch"`` the walk is not used and its rows
-        are placeholders). Returns ``(params, T_π, inverse, walk_start, walk_index,
-        walk_prob, truncated_mass, num_accepted, solved)`` in the problem's dtype (indices
-        int32); ``width``: the successors ``B`` kept per walk row (default
-        :func:`~birl.inference.trpo_kernel.walk_width`).
+        are placeholders). Returns a :class:`~birl.inference.solvers.trpo_cache.HostSolve`
+        in the problem's dtype (indices int32); ``width``: the successors ``B`` kept per walk
+        row (default :func:`~birl.inference.solvers.trpo_cache.walk_successors`).
         """
         cfg, S, sim = self.config, problem.num_states, self.simulator
         dtype = np.dtype(problem.transition.dtype)
-        C, B = cfg.walk_width, tk.walk_width(problem) if width is None else int(width)
+        C = cfg.walk_sites
+        B = tc.walk_successors(problem) if width is None else int(width)
         if warm:
             targets = None if targets is None else np.asarray(targets, float)
             result = self.solve(problem, np.asarray(reward, float), seed=int(seed),
@@ -326,47 +332,48 @@ class TRPOSolver:
             t_pi, means = self._policy_rows(problem, new_params, seed)
         else:
             new_params, t_pi, solved = self.solve_from_scratch(problem, reward, int(seed))
-            means, _ = tk.policy_means(problem, new_params, cfg)
+            means, _ = policy_means(problem, new_params, cfg)
             accepted = 0
         start = problem.action_space.wrap(means)  # the walks start from the mean's point
         if cfg.resolve == "warm":
             crn = np.random.SeedSequence([cfg.seed, int(seed) & 0xFFFFFFFF, 1])
-            r = tk.walk_reach(cfg.walk_steps)
+            r = walk_reach(cfg.walk_steps)
             sites = start[:, None] + cfg.walk_step_size * np.arange(-r, r + 1)[None, :]
             sigmas = np.full(2 * r + 1, problem.sigma)
-            index, prob, cut = tk.coupled_rows(
+            index, prob, cut = tc.coupled_rows(
                 sim, problem.action_space, sites, sigmas, cfg.cache_samples, crn, B
             )
         else:
             index, prob, cut = np.zeros((S, C, B)), np.zeros((S, C, B)), 0.0
             prob[..., 0] = 1.0
-        with _single_thread():
-            inverse = torch.linalg.inv(torch.tensor(np.eye(S) - problem.gamma * t_pi)).numpy()
+        inverse = _inverse(np.eye(S) - problem.gamma * t_pi)
         arrays = (new_params, t_pi, inverse, start, index, prob, cut, accepted, solved)
         kinds = (dtype,) * 4 + (np.int32,) + (dtype,) * 2 + (np.int32, np.bool_)
-        return tuple(np.asarray(a, k) for a, k in zip(arrays, kinds))
+        return HostSolve(*(np.asarray(a, k) for a, k in zip(arrays, kinds)))
 
     def _resolve(self, problem, params, reward, seed, *, warm: bool, targets=None):
-        S, C = problem.num_states, self.config.walk_width
+        """``(state, num_accepted, solved)``: :meth:`resolve_on_host` through a host callback,
+        and the kernel state built from its :class:`HostSolve`."""
+        S, C = problem.num_states, self.config.walk_sites
         if self.config.resolve == "scratch":
             B = 1  # the walk is not used
         elif isinstance(problem.transition, jax.core.Tracer):
             B = S  # the problem is an argument of the compiled chain: keep every successor
         else:
-            B = tk.walk_width(problem)
+            B = tc.walk_successors(problem)
         dtype = problem.transition.dtype
-        kinds = [
-            (params.shape, dtype),
-            ((S, S), dtype),
-            ((S, S), dtype),
-            ((S,), dtype),
-            ((S, C, B), jnp.int32),
-            ((S, C, B), dtype),
-            ((), dtype),
-            ((), jnp.int32),
-            ((), jnp.bool_),
-        ]
-        shapes = tuple(jax.ShapeDtypeStruct(shape, kind) for shape, kind in kinds)  # fmt: skip
+        kinds = HostSolve(
+            params=(params.shape, dtype),
+            policy_transition=((S, S), dtype),
+            inverse=((S, S), dtype),
+            walk_start=((S,), dtype),
+            walk_index=((S, C, B), jnp.int32),
+            walk_prob=((S, C, B), dtype),
+            truncated_mass=((), dtype),
+            num_accepted=((), jnp.int32),
+            solved=((), jnp.bool_),
+        )
+        shapes = HostSolve(*(jax.ShapeDtypeStruct(shape, kind) for shape, kind in kinds))
         arrays = _problem_arrays(problem)
 
         def host(params, reward, seed, targets, *arrays):
@@ -378,10 +385,10 @@ class TRPOSolver:
         out = jax.pure_callback(
             host, shapes, params, reward, seed, no_targets, *arrays, vmap_method="sequential"
         )
-        state = tk.assemble_state(
-            problem, reward, out[:7], baseline=self.config.staleness_baseline, seed=seed
+        state = tc.assemble_state(
+            problem, reward, out, baseline=self.config.staleness_baseline, seed=seed
         )
-        return state, out[7], out[8]
+        return state, out.num_accepted, out.solved
 
     # ------------------------------------------------------------------ protocol
     def _check_problem(self, problem):
@@ -390,7 +397,7 @@ class TRPOSolver:
                 "TRPOSolver needs a continuous-action Problem (with an action_space, means and "
                 f"sigma); got {problem!r}. Use ExactSolver for a discrete problem"
             )
-        tk.check_walk(problem, self.config)
+        tc.check_walk(problem, self.config)
 
     def init(self, problem: Problem, reward, rng_key) -> TRPOPolicyState:
         """Solve for ``reward`` from scratch; the chain's seed is drawn from ``rng_key``."""
@@ -398,8 +405,8 @@ class TRPOSolver:
         if rng_key is None:
             raise TypeError("TRPOSolver.init needs a JAX PRNG key (rng_key=jax.random.key(0))")
         reward = jnp.asarray(reward, problem.transition.dtype)
-        n_inputs = tk.policy_inputs(problem, self.config).shape[1]
-        n_params = tk.num_parameters(n_inputs, self.config.hidden_sizes)
+        n_inputs = policy_inputs(problem, self.config).shape[1]
+        n_params = num_parameters(n_inputs, self.config.hidden_sizes)
         seed = self.seed_from_key(rng_key)
         params = jnp.zeros((n_params,), reward.dtype)
         return self._resolve(problem, params, reward, seed, warm=False)[0]
@@ -423,22 +430,28 @@ class TRPOSolver:
             st, n, solved = self._resolve(problem, state.params, reward, state.seed, warm=False)
             return st, self.q_values(problem, st, reward), SolveInfo(solved, n)
         k_walk, k_seed = jax.random.split(rng_key)
-        st = tk.rank_one_update(problem, state, j, delta)
-        stale = tk.staleness_gap(problem, st, reward, k_walk, cfg) > cfg.staleness_tol
+        st = tc.rank_one_update(problem, state, j, delta)
+        stale = tc.staleness_gap(problem, st, reward, k_walk, cfg) > cfg.staleness_tol
         seed = self.seed_from_key(k_seed)
 
         def resolve(s):
             targets = None
             if cfg.warm_improvement:
-                targets = tk.improvement_targets(problem, s, reward, cfg)
+                targets = tc.improvement_targets(problem, s, reward, cfg)
             out = self._resolve(problem, s.params, reward, seed, warm=True, targets=targets)
             return out[0]._replace(seed=s.seed), out[1]
 
         st, n = lax.cond(stale, resolve, lambda s: (s, jnp.zeros((), jnp.int32)), st)
         st = lax.cond(
             st.since_refresh >= cfg.refresh_every,
-            lambda s: tk.refresh_values(problem, s, reward),
+            lambda s: tc.refresh_values(problem, s, reward),
             lambda s: s,
             st,
         )
         return st, self.q_values(problem, st, reward), SolveInfo(stale, n)
+
+    def commit(self, problem: Problem, state: TRPOPolicyState, proposal: TRPOPolicyState,
+               reward, accept) -> TRPOPolicyState:  # fmt: skip
+        """The next state: ``proposal`` (a complete state, see :meth:`propose`) if ``accept``,
+        else ``state``, selected array by array."""
+        return jax.tree.map(lambda new, old: jnp.where(accept, new, old), proposal, state)

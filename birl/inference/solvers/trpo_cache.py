@@ -1,29 +1,17 @@
-"""The torch-free half of the TRPO solver: policy maths, Monte Carlo, kernel arithmetic.
-
-Everything here is numpy or JAX, so it serves an ILE, a plot or the kernel's jitted
-arithmetic without importing torch; :mod:`birl.inference.trpo_config` holds the settings
-(re-exported here), :mod:`birl.inference.trpo_optim` the optimiser and
-:mod:`birl.inference.trpo` the solver.
-
-**Policy.** A Gaussian on the *normalised* action ``u``: ``u ~ N(f_θ(x̂_s), exp(ℓ)²)``,
-``a = wrap(c + w·u)``, with ``f_θ`` an MLP of the standardised features ``x̂_s`` (one-hot
-states when the problem has none) and a learned log-std ``ℓ``. ``c`` is the middle of the
-action interval; ``w = (high − low)/2`` on an interval, ``w = width/2π`` on a circle (``u`` in
-radians for an angle). The density is the normal on the real line: on a circle the MLP's mean
-is unconstrained and the environment takes the angle modulo ``2π``; on an interval it clips.
-Ratios and KL divergences use this density of the drawn ``u``. The flat ``θ`` holds, per
-layer, ``W`` (out × in, row-major) then ``b``, and finally ``ℓ`` (:func:`mlp_forward`).
+"""The TRPO solver's kernel cache (JAX) and its Monte Carlo rows (numpy), torch-free.
 
 **Kernel state** (:class:`TRPOPolicyState`): ``θ``, the policy's ``T_π``,
 ``M = (I − γT_π)⁻¹``, ``V^π = M R``, ``γ T V`` over the lifted MDP's ``K`` candidates and the
-rows of the random-walk candidates ``N(mean_s + h·o, σ²)``, ``|o| ≤ r`` (:func:`walk_reach`),
-around the policy's mean — all estimated once per solved policy (thesis Alg. 7/8: sample,
-simulate, count) and cached as padded successor lists. The policy's row and the candidates'
-rows are drawn with common random numbers (:func:`coupled_rows`), so their differences carry
-little Monte Carlo noise. With ``resolve="scratch"`` (default) every proposal is scored by a
-solve from scratch on the host (:class:`birl.inference.trpo.TRPOSolver`) and the walk's
-rows are not drawn. With ``resolve="warm"`` a proposal ``R̃ = R + δ e_j`` costs
-O(S·(K + C)·B):
+rows of the random-walk candidates ``N(mean_s + h·o, σ²)``, ``|o| ≤ r``
+(:func:`~birl.inference.solvers.trpo_config.walk_reach`), around the policy's mean — all
+estimated once per solved policy (thesis Alg. 7/8: sample, simulate, count) and cached as
+padded successor lists (``B`` per row, :func:`walk_successors`). The host callback returns a
+solved policy as a :class:`HostSolve`, from which :func:`assemble_state` builds the state.
+The policy's row and the candidates' rows are drawn with common random numbers
+(:func:`coupled_rows`), so their differences carry little Monte Carlo noise. With
+``resolve="scratch"`` (default) every proposal is scored by a solve from scratch on the host
+(:class:`birl.inference.solvers.trpo.TRPOSolver`) and the walk's rows are not drawn. With
+``resolve="warm"`` a proposal ``R̃ = R + δ e_j`` costs O(S·(K + C)·B):
 
 1. ``V ← V + δ M e_j`` and the futures ``+ γ T (δ M e_j)`` (:func:`rank_one_update`);
 2. one random walk per state from the policy's mean (``random_walk_candidates``); every
@@ -34,16 +22,13 @@ O(S·(K + C)·B):
 3. if stale, a warm re-solve from ``θ`` on the host (``jax.pure_callback``: all it needs
    travels in the state): the greedy policy-improvement step over the cached candidates
    (:func:`improvement_targets`: the stale states' means only, a Gauss–Newton fit on the
-   host), then TRPO
-   iterations; the state is rebuilt (:func:`assemble_state`).
+   host), then TRPO iterations; the state is rebuilt (:func:`assemble_state`).
 
 The likelihood gets ``Q(s, k) = R(s) + γ T[s, k]·V^π`` over the lifted MDP's candidates.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -51,49 +36,24 @@ import jax.numpy as jnp
 import numpy as np
 
 from birl.inference.random_walk import random_walk_candidates
-from birl.inference.trpo_config import (
-    ACTIVATIONS,
-    ADVANTAGES,
-    INIT_POLICIES,
-    RESOLVES,
-    SAMPLINGS,
-    TRPOConfig,
-    _is_int,
-    walk_reach,
-)
+from birl.inference.solvers.trpo_config import TRPOConfig, walk_reach
 from birl.models.problem import ActionSpace, Problem
 
 __all__ = [
-    "ACTIVATIONS",
-    "ADVANTAGES",
-    "INIT_POLICIES",
-    "RESOLVES",
-    "SAMPLINGS",
-    "TRPOConfig",
+    "HostSolve",
     "TRPOPolicyState",
-    "action_scale",
     "assemble_state",
     "check_walk",
     "coupled_rows",
     "estimate_rows",
-    "gae",
-    "gaussian_policy_transition",
     "improvement_targets",
-    "mlp_forward",
-    "num_parameters",
-    "policy_inputs",
-    "policy_means",
     "rank_one_update",
     "refresh_values",
-    "rollouts",
-    "vine_batch",
     "sparse_expect",
     "sparse_rows",
     "staleness_gap",
-    "trpo_policy_value",
     "walk_columns",
-    "walk_reach",
-    "walk_width",
+    "walk_successors",
 ]
 
 _MAX_CHUNK = 1 << 20  # simulator samples per vectorised call
@@ -102,8 +62,9 @@ _MAX_CHUNK = 1 << 20  # simulator samples per vectorised call
 class TRPOPolicyState(NamedTuple):
     """The TRPO solver's cached Gaussian policy and its values (arrays only).
 
-    ``C = 2r + 1`` random-walk sites per state (offsets ``−r..r`` lattice steps from the
-    policy's mean, ``r =`` :func:`walk_reach`), ``B`` successors kept per candidate row.
+    ``C = 2r + 1`` random-walk sites per state (``TRPOConfig.walk_sites``: offsets ``−r..r``
+    lattice steps from the policy's mean, ``r =`` :func:`~.trpo_config.walk_reach`), ``B``
+    successors kept per candidate row (:func:`walk_successors`).
     """
 
     params: jax.Array
@@ -138,84 +99,34 @@ class TRPOPolicyState(NamedTuple):
     ``resolve="scratch"`` every solve of the chain uses its random numbers."""
 
 
-# ---------------------------------------------------------------------------- policy maths
-def num_parameters(num_features: int, hidden_sizes) -> int:
-    """Length ``P`` of the flat parameter vector: every layer's ``W`` and ``b``, then ``ℓ``."""
-    sizes = [int(num_features), *map(int, hidden_sizes), 1]
-    return sum(o * i + o for i, o in zip(sizes[:-1], sizes[1:])) + 1
+class HostSolve(NamedTuple):
+    """A solved policy as the host callback returns it (numpy there, arrays in the kernel).
 
-
-def mlp_forward(params, x, hidden_sizes, activation: Callable):
-    """``f_θ(x)`` of the flat-parameter MLP, shape (N,), for numpy, JAX or torch arrays.
-
-    Parameters
-    ----------
-    params : array (P,)
-        Flat parameters (see :func:`num_parameters`); the last entry, ``ℓ``, is not used.
-    x : array (N, F)
-    hidden_sizes : sequence of int
-    activation : callable
-        The backend's non-linearity (``np.tanh``, ``jnp.tanh``, ``torch.tanh``, ...).
+    :meth:`TRPOSolver.resolve_on_host <birl.inference.solvers.trpo.TRPOSolver.resolve_on_host>`
+    returns it in the problem's dtype (indices int32); :func:`assemble_state` builds the
+    kernel state from it. ``C = TRPOConfig.walk_sites`` random-walk sites per state, ``B``
+    successors kept per walk row (:func:`walk_successors`).
     """
-    sizes = [x.shape[-1], *hidden_sizes, 1]
-    h, off = x, 0
-    for layer, (i, o) in enumerate(zip(sizes[:-1], sizes[1:])):
-        w = params[off : off + o * i].reshape(o, i)
-        off += o * i
-        b = params[off : off + o]
-        off += o
-        h = h @ w.T + b
-        if layer < len(sizes) - 2:
-            h = activation(h)
-    return h[:, 0]
 
-
-def policy_inputs(problem: Problem, config: TRPOConfig | None = None) -> np.ndarray:
-    """Network inputs ``x̂`` of shape (S, F): standardised features, or one-hot states.
-
-    With ``config`` and ``S ≤ config.onehot_max_states`` the one-hot states are appended to
-    the features.
-    """
-    S = problem.num_states
-    if problem.features is None:
-        return np.eye(S)
-    f = np.asarray(problem.features, dtype=float)
-    std = f.std(0)
-    out = (f - f.mean(0)) / np.where(std > 1e-12, std, 1.0)
-    if config is not None and S <= config.onehot_max_states:
-        out = np.concatenate([out, np.eye(S)], axis=1)
-    return out
-
-
-def action_scale(space: ActionSpace) -> tuple[float, float]:
-    """``(c, w)`` of the map ``a = c + w·u`` from the normalised action ``u``."""
-    centre = 0.5 * (space.low + space.high)
-    scale = space.width / (2.0 * math.pi) if space.circular else 0.5 * space.width
-    return centre, scale
-
-
-def _numpy_activation(config: TRPOConfig):
-    return np.tanh if config.activation == "tanh" else (lambda h: np.maximum(h, 0.0))
-
-
-def policy_means(problem: Problem, params, config: TRPOConfig) -> tuple[np.ndarray, float]:
-    """Mean action per state, shape (S,), and the action std (numpy), in action units.
-
-    ``mean_s = c + w·f_θ(x̂_s)`` on the real line (the policy draws ``a = wrap(mean_s +
-    std·ε)``; ``space.wrap(mean_s)`` is the mean's point on the action space), ``std =
-    w·exp(ℓ)``.
-    """
-    params = np.asarray(params, dtype=float)
-    x = policy_inputs(problem, config)
-    expected = num_parameters(x.shape[1], config.hidden_sizes)
-    if params.shape != (expected,):
-        raise ValueError(
-            f"params must be a flat vector of shape ({expected},) for hidden sizes "
-            f"{config.hidden_sizes} and {x.shape[1]} inputs; got {params.shape}"
-        )
-    c, w = action_scale(problem.action_space)
-    f = mlp_forward(params, x, config.hidden_sizes, _numpy_activation(config))
-    return c + w * f, float(w * np.exp(params[-1]))
+    params: jax.Array
+    """(P,) — flat policy parameters ``θ``."""
+    policy_transition: jax.Array
+    """(S, S) — the policy's ``T_π`` (closed form or Monte Carlo)."""
+    inverse: jax.Array
+    """(S, S) — ``(I − γ T_π)⁻¹``."""
+    walk_start: jax.Array
+    """(S,) — the policy's mean action per state, on the action space."""
+    walk_index: jax.Array
+    """(S, C, B) int32 — successors of the random-walk candidates' rows (placeholders with
+    ``resolve="scratch"``)."""
+    walk_prob: jax.Array
+    """(S, C, B) — their Monte Carlo probabilities."""
+    truncated_mass: jax.Array
+    """() — largest probability mass dropped from a walk row to fit ``B`` successors."""
+    num_accepted: jax.Array
+    """() int32 — TRPO updates a warm re-solve accepted (0 for a solve from scratch)."""
+    solved: jax.Array
+    """() bool — a TRPO solve ran (false: the memo answered)."""
 
 
 # ---------------------------------------------------------------------------- Monte Carlo
@@ -293,140 +204,6 @@ def coupled_rows(simulator, space: ActionSpace, means, stds, num_samples, seed, 
     return np.stack(index, axis=1), np.stack(prob, axis=1), max(cut)
 
 
-def gaussian_policy_transition(problem: Problem, params, *, simulator, rng, config=None,
-                               num_samples=None) -> np.ndarray:  # fmt: skip
-    """Monte Carlo ``T_π[s, s']`` of the Gaussian policy ``θ = params``, shape (S, S).
-
-    ``num_samples`` per state (default ``config.policy_samples``) from ``rng``, a
-    ``numpy.random.Generator``.
-    """
-    config = TRPOConfig() if config is None else config
-    if not isinstance(rng, np.random.Generator):
-        raise TypeError(f"rng must be a numpy Generator; got {type(rng).__name__}")
-    n = config.policy_samples if num_samples is None else num_samples
-    if not (_is_int(n) and n >= 1):
-        raise ValueError(f"num_samples must be a positive integer; got {n!r}")
-    means, std = policy_means(problem, params, config)
-    return estimate_rows(simulator, problem.action_space, means, std, n, rng)
-
-
-def trpo_policy_value(problem: Problem, reward, params, *, simulator=None, rng=None,
-                      config=None, transition=None, num_samples=None) -> np.ndarray:  # fmt: skip
-    """``V^π = (I − γ T_π)⁻¹ R`` of the Gaussian policy under ``reward``, shape (S,).
-
-    The ILE of a TRPO learner evaluates its policy under the *true* reward this way.
-
-    Parameters
-    ----------
-    problem : Problem
-    reward : array (S,)
-    params : array (P,) or TRPOPolicyState
-        Flat policy parameters, or a solver state (whose ``policy_transition`` is used
-        unless a ``simulator`` is given).
-    simulator, rng, config, num_samples
-        Estimate ``T_π`` afresh by Monte Carlo (:func:`gaussian_policy_transition`).
-    transition : array (S, S), optional
-        A given ``T_π``.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> from birl.models import ActionSpace, Problem
-    >>> T = np.zeros((2, 1, 2)); T[:, 0, 1] = 1.0
-    >>> p = Problem.continuous(T, action_space=ActionSpace.angle(), means=[0.0])
-    >>> stay = np.array([[0.0, 1.0], [0.0, 1.0]])
-    >>> trpo_policy_value(p, [0.0, 1.0], None, transition=stay).round(3).tolist()
-    [9.0, 10.0]
-    """
-    S = problem.num_states
-    reward = np.asarray(reward, dtype=float)
-    if reward.shape != (S,):
-        raise ValueError(f"reward must have shape (S,) = ({S},); got {reward.shape}")
-    if isinstance(params, TRPOPolicyState):
-        if transition is None and simulator is None:
-            transition = params.policy_transition
-        params = params.params
-    if transition is None:
-        if simulator is None or rng is None:
-            raise ValueError(
-                "trpo_policy_value needs T_π: pass transition=, a TRPOPolicyState, or "
-                "simulator= and rng= to estimate it"
-            )
-        transition = gaussian_policy_transition(
-            problem, params, simulator=simulator, rng=rng, config=config, num_samples=num_samples
-        )
-    t = np.asarray(transition, dtype=float)
-    if t.shape != (S, S):
-        raise ValueError(f"transition must have shape (S, S) = ({S}, {S}); got {t.shape}")
-    return np.linalg.solve(np.eye(S) - problem.gamma * t, reward)
-
-
-# ---------------------------------------------------------------------------- rollouts
-def gae(deltas: np.ndarray, discount: float, lam: float) -> np.ndarray:
-    """GAE(λ) along the last axis: ``Â_t = δ_t + γλ Â_{t+1}``, ``Â_H = 0`` (shape kept)."""
-    adv, acc = np.zeros_like(deltas), np.zeros(deltas.shape[:-1])
-    for t in range(deltas.shape[-1] - 1, -1, -1):
-        acc = deltas[..., t] + discount * lam * acc
-        adv[..., t] = acc
-    return adv
-
-
-def vine_batch(problem, simulator, reward, value, mean_u, std_u, config, rng, *, gamma,
-               action_rows=None):  # fmt: skip
-    """TRPO's vine batch: ``(states, u, advantages)``, each (S·A,), ``A = config.vine_actions``.
-
-    Every state with ``A`` draws ``u ~ N(mean_u[s], std_u²)``; ``Â(s, u) = Q(s, a) −
-    mean_{u'} Q(s, a')`` with ``Q(s, a) = R(s) + γ E[V(s') | s, a]``, ``a = wrap(c + w·u)``,
-    the expectation from ``action_rows(states, actions) -> (M, S)`` (closed form) or
-    ``config.vine_samples`` simulator draws per action; with ``config.state_advantages``
-    each state's ``Â`` is divided by its sd (plus a tenth of the mean sd over states).
-    """
-    space, (c, w) = problem.action_space, action_scale(problem.action_space)
-    S, n = problem.num_states, config.vine_actions
-    states = np.repeat(np.arange(S), n)
-    u = mean_u[states] + std_u * rng.standard_normal(S * n)
-    actions = space.wrap(c + w * u)
-    if action_rows is not None:
-        expected = np.asarray(action_rows(states, actions)) @ value
-    else:
-        m = config.vine_samples
-        nxt = np.asarray(simulator(np.repeat(states, m), np.repeat(actions, m), rng))
-        if nxt.shape != (S * n * m,) or nxt.min() < 0 or nxt.max() >= S:
-            raise ValueError(
-                f"simulator must return next states of shape {(S * n * m,)} in [0, {S}); got "
-                f"shape {nxt.shape}, range [{nxt.min()}, {nxt.max()}]"
-            )
-        expected = value[nxt].reshape(S * n, m).mean(1)
-    q = (reward[states] + gamma * expected).reshape(S, n)
-    adv = q - q.mean(1, keepdims=True)
-    if config.state_advantages:
-        sd = adv.std(1, keepdims=True)
-        adv = adv / (sd + 0.1 * sd.mean() + 1e-12)
-    return states, u, adv.reshape(-1)
-
-
-def rollouts(problem, simulator, mean_u, std_u, config, rng):
-    """TRPO's batch: ``(states, u, next_states)``, each (E, H), ``E = batch_size // horizon``
-    rollouts of ``horizon`` steps from uniform random starts, ``u ~ N(mean_u[s], std_u²)``."""
-    space, (c, w) = problem.action_space, action_scale(problem.action_space)
-    n_env, horizon, S = config.batch_size // config.horizon, config.horizon, problem.num_states
-    states, nxt = np.empty((2, n_env, horizon), np.int64)
-    us = np.empty((n_env, horizon))
-    s = rng.integers(0, S, n_env)
-    for t in range(horizon):
-        u = mean_u[s] + std_u * rng.standard_normal(n_env)
-        s_next = np.asarray(simulator(s, space.wrap(c + w * u), rng))
-        if s_next.shape != s.shape or s_next.min() < 0 or s_next.max() >= S:
-            raise ValueError(
-                f"simulator must return next states of shape {s.shape} in [0, {S}); got shape "
-                f"{s_next.shape}, range [{s_next.min()}, {s_next.max()}]"
-            )
-        states[:, t], us[:, t], nxt[:, t] = s, u, s_next
-        s = s_next
-    return states, us, nxt
-
-
-# ---------------------------------------------------------------------------- JAX side
 def sparse_expect(index, prob, v):
     """``Σ_b prob[..., b] · v[index[..., b]]`` (JAX), shape ``index.shape[:-1]``."""
     return jnp.sum(prob * v[index], axis=-1)
@@ -443,7 +220,7 @@ def walk_columns(means, start, space: ActionSpace, step: float, reach: int):
     return jnp.clip(jnp.round(diff / step).astype(jnp.int32) + reach, 0, 2 * reach)
 
 
-def walk_width(problem: Problem) -> int:
+def walk_successors(problem: Problem) -> int:
     """Successors ``B`` kept per random-walk candidate row: twice the lifted MDP's widest row.
 
     The candidates are Gaussians like the lifted MDP's own, so their rows have about as many
@@ -473,23 +250,25 @@ def _values(problem: Problem, reward, inverse, walk_index, walk_prob):
     return value, future, gamma * sparse_expect(walk_index, walk_prob, value)
 
 
-def assemble_state(problem: Problem, reward, host, *, baseline: bool, seed) -> TRPOPolicyState:
+def assemble_state(problem: Problem, reward, host: HostSolve, *, baseline: bool,
+                   seed) -> TRPOPolicyState:  # fmt: skip
     """The kernel state of a freshly solved policy (JAX).
 
-    ``host = (params, policy_transition, inverse, walk_start, walk_index, walk_prob,
-    truncated_mass)`` as the host callback returns them; ``V = M R``, the futures, and the
+    ``host`` is the host callback's :class:`HostSolve`; ``V = M R``, the futures, and the
     leads ``max(Q^π − V^π, 0)`` (zeros when ``baseline`` is false) follow; ``seed`` is the
     chain's seed (kept in the state).
     """
-    params, t_pi, inverse, start, index, prob, truncated = host
-    value, future, walk_future = _values(problem, reward, inverse, index, prob)
+    value, future, walk_future = _values(
+        problem, reward, host.inverse, host.walk_index, host.walk_prob
+    )
     base = (reward - value)[:, None]
     lead, walk_lead = jnp.maximum(future + base, 0.0), jnp.maximum(walk_future + base, 0.0)
     if not baseline:
         lead, walk_lead = jnp.zeros_like(lead), jnp.zeros_like(walk_lead)
     return TRPOPolicyState(
-        params, value, inverse, t_pi, future, start, index, prob, walk_future, lead, walk_lead,
-        truncated, jnp.zeros((), jnp.int32), jnp.asarray(seed, jnp.int32),
+        host.params, value, host.inverse, host.policy_transition, future, host.walk_start,
+        host.walk_index, host.walk_prob, walk_future, lead, walk_lead, host.truncated_mass,
+        jnp.zeros((), jnp.int32), jnp.asarray(seed, jnp.int32),
     )  # fmt: skip
 
 

@@ -57,6 +57,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from birl._validate import check_int, check_positive
 from birl.domains.carfollowing import BinnedKinematicSimulator, check_step
 from birl.domains.idm import (
     A_MAX_FT,
@@ -124,10 +125,8 @@ class HighwayConfig:
             raise ValueError(
                 f"binning must bin the variables {HIGHWAY_BINNING.names}; got {self.binning.names}"
             )
-        if int(self.num_candidates) < 2 or not self.sigma > 0:
-            raise ValueError(
-                f"need num_candidates >= 2 and sigma > 0; got {self.num_candidates}, {self.sigma}"
-            )
+        check_int("num_candidates", self.num_candidates, 2)
+        check_positive("sigma", self.sigma)
 
     @property
     def hold(self) -> int:

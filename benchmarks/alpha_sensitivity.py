@@ -1,7 +1,7 @@
 """ILE of converged BIRL posteriors against the likelihood's α (fixed 1, 5, 20, or inferred).
 
 Thesis Object-World, one setting, worlds from training seeds (not the table's trial seeds):
-for each world, :func:`birl.experiments.converge.run_until_converged` (4 chains, adapted
+for each world, :func:`birl.inference.converge.run_until_converged` (4 chains, adapted
 step) with α fixed at 1, 5 and 20, and with α under the hyperprior ``LogNormal(log 5, 1)``.
 Prints, per α, the mean and median ILE (p = 1) of the posterior-mean reward, the share of
 converged runs, the worst R-hat, and the posterior median of α when it is inferred.
@@ -21,7 +21,7 @@ import numpy as np
 import numpyro.distributions as dist
 
 from birl.domains import objectworld
-from birl.experiments.converge import run_until_converged
+from birl.inference.converge import run_until_converged
 from birl.models import birl_model
 from birl.reports import ile
 

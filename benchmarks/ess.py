@@ -1,7 +1,7 @@
 """Effective samples per second: tuned PolicyWalk against the fixed-step PolicyWalk.
 
 For each problem, two chains of the compiled PolicyWalk + ExactSolver (run one after the
-other through :func:`birl.experiments.checkpoint.run_policywalk`), compile excluded (a short
+other through :func:`birl.inference.checkpoint.run_policywalk`), compile excluded (a short
 call with the same block size compiles first): the fixed lattice step the package used
 before adaptation, and the step adapted during warm-up (target acceptance 0.3, with the shift
 move and the redraw move). Prints proposals/s, the minimum bulk ESS over states and min-ESS
@@ -22,7 +22,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from birl.domains import objectworld  # noqa: E402
-from birl.experiments.checkpoint import run_policywalk  # noqa: E402
+from birl.inference.checkpoint import run_policywalk  # noqa: E402
 from birl.inference.convergence import ess_bulk, rank_normalised_rhat  # noqa: E402
 from birl.models import birl_model  # noqa: E402
 

@@ -2,7 +2,7 @@
 
 Thesis Object-World setting 2 (5×5, two blue and one red object, K = 16 angle candidates,
 10 demonstrations of length 4), BIRL with PolicyWalk and the exact solver, run by
-:func:`birl.experiments.converge.run_until_converged`: 4 chains from over-dispersed starts,
+:func:`birl.inference.converge.run_until_converged`: 4 chains from over-dispersed starts,
 5,000 warm-up iterations adapting the lattice step (target acceptance 0.3), then rounds of
 20,000 iterations (doubling) until every state's rank-normalised split R-hat ≤ 1.05 and bulk
 ESS ≥ 400, capped at 320,000 per chain; uniform prior on [−1, 1], α = 5. The report's first
@@ -40,7 +40,7 @@ def _objectworld_sections(
     import pandas as pd
 
     from birl.domains import objectworld
-    from birl.experiments.converge import run_until_converged
+    from birl.inference.converge import run_until_converged
     from birl.models import birl_model
     from birl.reports import (
         FigureBlock,

@@ -11,8 +11,8 @@ import pytest
 from _chains import tabular_instance
 from numpyro.infer import MCMC
 
-from birl.experiments.converge import NotConvergedWarning, run_until_converged
 from birl.inference import ExactSolver, PolicyWalk
+from birl.inference.converge import NotConvergedWarning, run_until_converged
 from birl.inference.convergence import ess_bulk, rank_normalised_rhat, summarise_convergence
 from birl.inference.enumerate import enumerate_posterior
 from birl.inference.policywalk import dual_averaging

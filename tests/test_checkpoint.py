@@ -13,8 +13,10 @@ import numpy as np
 import pytest
 from numpyro.infer import MCMC
 
-from birl.experiments.checkpoint import CHECKPOINT_FORMAT, run_policywalk
-from birl.experiments.storage import (
+from birl.inference import ExactSolver, PolicyWalk
+from birl.inference.checkpoint import CHECKPOINT_FORMAT, run_policywalk
+from birl.models import birl_model
+from birl.storage import (
     atomic_write,
     atomic_write_json,
     atomic_write_npz,
@@ -22,8 +24,6 @@ from birl.experiments.storage import (
     is_temporary,
     read_json,
 )
-from birl.inference import ExactSolver, PolicyWalk
-from birl.models import birl_model
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -227,7 +227,7 @@ def test_sigkilled_chain_resumes_to_the_uninterrupted_draws(tmp_path):
     script = WORLD_SOURCE + textwrap.dedent(
         f"""
         import time
-        from birl.experiments.checkpoint import run_policywalk
+        from birl.inference.checkpoint import run_policywalk
         from birl.models import birl_model
         run_policywalk(birl_model, problem, demos, checkpoint={str(path)!r},
                        checkpoint_every={BLOCK}, callback=lambda done, total: time.sleep(0.5),

@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 from numpyro.infer import MCMC
 
-from birl.experiments.checkpoint import clear_compiled_cache, run_policywalk
-from birl.experiments.converge import run_until_converged
 from birl.inference import ExactSolver, PolicyWalk
+from birl.inference.checkpoint import clear_compiled_cache, run_policywalk
+from birl.inference.converge import run_until_converged
 from birl.models import birl_model
 from birl.models.gp_prior import GPPrior
 

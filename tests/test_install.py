@@ -6,7 +6,7 @@
 * ``import birl.experiments`` (and the other core packages) loads neither torch nor dask.
 * With torch, dask, distributed and SUMO hidden (``PathFinder`` made blind to them, so
   that their import fails as if they were not installed), the core imports, ``birl-trpo`` is left
-  out of the registry and asking for it, for ``birl.inference.trpo`` or for a sweep on Dask
+  out of the registry and asking for it, for ``birl.inference.solvers.trpo`` or for a sweep on Dask
   workers names the ``pip install 'birl[...]'`` that installs it; the README's exact-solver
   quickstart runs (slow).
 * The README's section "Your own simulator" runs as written (slow), and a

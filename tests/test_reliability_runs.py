@@ -18,11 +18,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from birl import storage
 from birl.cli import main
-from birl.experiments import METHODS, RunFolder, TrialResult, build_report, run_experiment, storage
+from birl.experiments import METHODS, RunFolder, TrialResult, build_report, run_experiment
 from birl.experiments.folder import RunFolderError, RunFolderInUse, load_posterior
 from birl.experiments.runner import SchedulerUnreachable, check_scheduler
-from birl.experiments.storage import CorruptFileError, read_json, read_npz
+from birl.storage import CorruptFileError, read_json, read_npz
 
 ROOT = Path(__file__).resolve().parents[1]
 NGSIM_GZ = ROOT / "birl" / "data" / "i80_sim" / "i80_sim_seed6_300s_lanes6-7.txt.gz"

@@ -16,7 +16,7 @@ from numpyro.infer import MCMC
 from scipy import stats
 
 import birl
-from birl.inference import ExactSolver, PolicyWalk
+from birl.inference import ExactSolver, PolicyWalk, arviz_io
 from birl.models import (
     ActionSpace,
     Demonstrations,
@@ -28,7 +28,6 @@ from birl.reports import (
     DIAGNOSTIC_COLUMNS,
     FigureBlock,
     Section,
-    arviz_io,
     column_label,
     convergence_banner,
     diagnostics_table,
@@ -269,7 +268,14 @@ def test_to_inference_data_from_mcmc(mcmc):
     fields = mcmc.get_extra_fields(group_by_chain=True)
     np.testing.assert_array_equal(ss["acceptance_rate"].values, np.asarray(fields["accept_prob"]))
     np.testing.assert_array_equal(ss["lp"].values, np.asarray(fields["lp"]))
-    assert get_group(idata, "observed_data") is None
+    assert get_group(idata, "observed_data") is None  # the factor's empty obs is dropped
+    # from_numpyro's log_likelihood: the "demonstrations" factor of every draw, which for a
+    # uniform prior is lp less the prior's constant log density.
+    ll = get_group(idata, "log_likelihood")["demonstrations"]
+    assert ll.shape == (2, 200)
+    log_prior = np.asarray(fields["lp"]) - ll.values
+    np.testing.assert_allclose(log_prior, log_prior.flat[0], atol=1e-4)
+    assert get_group(to_inference_data(mcmc, log_likelihood=False), "log_likelihood") is None
 
 
 def test_to_inference_data_optional_groups(mcmc):
@@ -349,6 +355,24 @@ def test_arviz_1x_branch_with_arviz_base(monkeypatch, rng, tmp_path):
     back = load_netcdf(save_netcdf(dt, tmp_path / "dt.nc"))
     assert isinstance(back, xr.DataTree)
     np.testing.assert_array_equal(posterior_reward(back), draws)
+
+
+def test_arviz_1x_from_numpyro(monkeypatch, mcmc):
+    """An MCMC run on the ArviZ ≥ 1 path goes through arviz_base.from_numpyro, completed."""
+    arviz_base = pytest.importorskip("arviz_base")
+    az1 = types.SimpleNamespace(
+        __version__="1.0.0", from_dict=arviz_base.from_dict, from_numpyro=arviz_base.from_numpyro
+    )
+    monkeypatch.setattr(arviz_io, "_import_arviz", lambda: az1)
+    demos = Demonstrations(states=np.array([0, 1, 1]), actions=np.array([1, 1, 1]))
+    dt = to_inference_data(mcmc, demos=demos, constant_data={"true_reward": [0.0, 1.0]})
+    assert isinstance(dt, xr.DataTree)
+    assert get_group(dt, "posterior")["reward"].dims == ("chain", "draw", "state")
+    assert set(get_group(dt, "sample_stats").data_vars) >= {"acceptance_rate", "lp"}
+    assert get_group(dt, "log_likelihood")["demonstrations"].shape == (2, 200)
+    obs = get_group(dt, "observed_data")
+    assert set(obs.data_vars) == {"demo_states", "demo_actions"}
+    assert get_group(dt, "constant_data")["true_reward"].dims == ("state",)
 
 
 # --------------------------------------------------------------------------- diagnostics

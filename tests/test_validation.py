@@ -49,7 +49,7 @@ def test_discrete_log_likelihood_accepts_traced_actions():
 
 
 def test_run_policywalk_on_a_discrete_problem_and_a_bad_step_size():
-    from birl.experiments.checkpoint import run_policywalk
+    from birl.inference.checkpoint import run_policywalk
 
     p = two_state_problem()
     demos = Demonstrations(states=np.array([0, 1, 1]), actions=np.array([1, 1, 1]))

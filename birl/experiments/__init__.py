@@ -17,10 +17,10 @@ Run Table 6.1 (2 worker processes) and write its report under ``runs/table61/rep
 * :mod:`~birl.experiments.runner` — the sweep on Dask, written trial by trial and atomically,
   resumable (:func:`run_experiment`, :func:`experiment_command`; tasks and the scheduler in
   :mod:`~birl.experiments.tasks`);
-* :mod:`~birl.experiments.checkpoint` — PolicyWalk chains in checkpointed blocks
-  (:func:`run_policywalk`);
-* :mod:`~birl.experiments.converge` — chains extended until they have mixed
-  (:func:`run_until_converged`);
+* the run helpers :func:`run_policywalk` (checkpointed, resumable chains) and
+  :func:`run_until_converged` (chains extended until they have mixed) live in the sampling
+  layer, :mod:`birl.inference.checkpoint` and :mod:`birl.inference.converge`, and are
+  re-exported here;
 * :mod:`~birl.experiments.table61` — tables, figures, diagnostics and an HTML index of a run
   (:func:`build_report`; its tables and convergence shares in
   :mod:`~birl.experiments.table61_tables`);
@@ -35,8 +35,6 @@ The domains (:mod:`birl.domains`) hold data and simulators; everything here runs
 Importing this package loads neither torch nor dask.
 """
 
-from birl.experiments.checkpoint import PolicyWalkRun, run_policywalk
-from birl.experiments.converge import ConvergedRun, NotConvergedWarning, run_until_converged
 from birl.experiments.folder import RunFolder, TrialFailure
 from birl.experiments.methods import (
     METHODS,
@@ -59,6 +57,8 @@ from birl.experiments.runner import (
     run_experiment,
 )
 from birl.experiments.trials import TrialOutcome, TrialSeeds, build_trial, run_trial, trial_seeds
+from birl.inference.checkpoint import PolicyWalkRun, run_policywalk
+from birl.inference.converge import ConvergedRun, NotConvergedWarning, run_until_converged
 
 __all__ = [
     "BIRLFit",

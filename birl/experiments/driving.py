@@ -239,8 +239,8 @@ def fit_birl(
     """
     import jax
 
-    from birl.experiments.converge import NotConvergedWarning, run_until_converged
     from birl.inference import ExactSolver
+    from birl.inference.converge import NotConvergedWarning, run_until_converged
     from birl.models import birl_model
 
     config = DrivingBIRLConfig() if config is None else config

@@ -8,7 +8,7 @@ Layout (under the run folder)::
     failures/s{setting}/{method}/t{trial:04d}.json    error and traceback of a failed trial
     .lock                                             held by the sweep writing the folder
 
-Every file is written atomically (:mod:`birl.experiments.storage`), the posterior before the
+Every file is written atomically (:mod:`birl.storage`), the posterior before the
 record, so a trial is finished exactly when its record exists and can be read.
 
 **One writer.** A sweep holds :meth:`RunFolder.lock` (an OS lock, ``fcntl.flock``, on
@@ -40,7 +40,7 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
-from birl.experiments.storage import (
+from birl.storage import (
     CorruptFileError,
     atomic_write,
     atomic_write_json,
@@ -291,7 +291,7 @@ class RunFolder:
         """Write the manifest of a new run, or check it against ``config`` to resume one.
 
         Call it while holding :meth:`lock`: resuming removes the temporary files of writers
-        that are gone (:func:`birl.experiments.storage.clean_temporary`).
+        that are gone (:func:`birl.storage.clean_temporary`).
         """
         self._check_usable()
         if self.manifest_path.exists():

@@ -109,7 +109,7 @@ class BIRLConfig:
     shift_move: bool = False
     """Follow each coordinate move by the shift move ``R ± δ·1``."""
     converge: bool = False
-    """Run :func:`birl.experiments.converge.run_until_converged` (``num_chains`` chains,
+    """Run :func:`birl.inference.converge.run_until_converged` (``num_chains`` chains,
     first round ``num_samples``, doubling to ``max_samples``) instead of fixed lengths."""
     max_samples: int = 320_000
     """Cap on the iterations per chain of a converging run."""

@@ -12,7 +12,7 @@ a Bayesian method. :data:`METHODS` registers them by name:
 ``birl-converged`` the same kernel with the step adapted during warm-up (target acceptance
                   0.3), the redraw and shift moves, and 4 over-dispersed chains extended
                   until every state's R-hat ≤ 1.05 and bulk ESS ≥ 400
-                  (:mod:`birl.experiments.converge`); its diagnostics record
+                  (:mod:`birl.inference.converge`); its diagnostics record
                   ``converged``, ``rhat_max``, ``ess_bulk_min``
 ``birl-mc``       ``birl-converged`` on the thesis pipeline's MDP: grid and random-walk
                   candidates (Alg. 6), transitions counted online from the simulator
@@ -21,7 +21,7 @@ a Bayesian method. :data:`METHODS` registers them by name:
                   :func:`birl.models.birl_model` accepts it (``"gp" in birl.models.PRIORS``)
 ``birl-trpo``     PolicyWalk on ``Q_TRPO(R)`` with delayed acceptance (the exact lifted
                   posterior screens each proposal; :mod:`birl.experiments.trpo_method`) —
-                  registered only if ``birl.inference.trpo`` imports (it needs torch)
+                  registered only if ``birl.inference.solvers.trpo`` imports (it needs torch)
 ``birl-nuts``     NUTS (:func:`birl.inference.run_nuts`, the implicit derivative of ``Q*``),
                   uniform prior on ``[-1, 1]^S``, α as ``birl-exact``, 4 chains (see
                   :class:`NUTSConfig`)
@@ -61,7 +61,6 @@ import jax
 import numpy as np
 
 from birl.domains.objectworld_thesis import ThesisWorld, simulate
-from birl.experiments.checkpoint import run_policywalk
 from birl.experiments.method_configs import (
     BIRLConfig,
     GPIRLMethodConfig,
@@ -70,6 +69,7 @@ from birl.experiments.method_configs import (
     ReferenceConfig,
     TrialResult,
 )
+from birl.inference.checkpoint import run_policywalk
 from birl.inference.gpirl_fit import fit_gpirl
 from birl.inference.lbfgs import fit_maxent
 from birl.models import PRIORS, Demonstrations, birl_model, reward_prior
@@ -136,7 +136,7 @@ def _birl(world, demos: Demonstrations, rng_key, config: BIRLConfig) -> TrialRes
         **prior_kwargs,
     )
     if config.converge:
-        from birl.experiments.converge import run_until_converged
+        from birl.inference.converge import run_until_converged
 
         out = run_until_converged(
             birl_model,

@@ -16,7 +16,7 @@ existing cluster instead, and ``workers=0`` runs them one by one in this process
     results.parquet, results.csv   all records, rewritten at the end of each invocation
 
 Only this process writes into the folder, each file atomically
-(:mod:`birl.experiments.storage`), the posterior before the record: a trial is finished
+(:mod:`birl.storage`), the posterior before the record: a trial is finished
 exactly when its record exists. It holds the folder's lock (:meth:`RunFolder.lock`) from
 start to end: a second sweep on the same folder is refused (:class:`RunFolderInUse`, naming
 the holder's pid and start time) instead of recomputing trials and removing the first one's
@@ -60,7 +60,6 @@ from birl.experiments.folder import (
     TrialFailure,
 )
 from birl.experiments.methods import METHODS, get_method
-from birl.experiments.storage import atomic_write, atomic_write_json
 from birl.experiments.tasks import (  # noqa: F401  (re-exported)
     DEFAULT_SCHEDULER_TIMEOUT,
     WORKER_ENVIRONMENT,
@@ -72,6 +71,7 @@ from birl.experiments.tasks import (  # noqa: F401  (re-exported)
     execute_trial,
 )
 from birl.experiments.trials import check_domain, domain_settings
+from birl.storage import atomic_write, atomic_write_json
 
 __all__ = [
     "DEFAULT_METHODS",

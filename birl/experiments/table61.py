@@ -36,7 +36,6 @@ import numpy as np
 import pandas as pd
 
 from birl.experiments.folder import RunFolder, load_posterior
-from birl.experiments.storage import CorruptFileError, is_temporary, read_json
 from birl.experiments.table61_tables import (  # noqa: F401  (re-exported)
     _LABELS,
     _STEMS,
@@ -53,6 +52,7 @@ from birl.experiments.table61_tables import (  # noqa: F401  (re-exported)
     runtime_table,
 )
 from birl.experiments.trials import build_trial
+from birl.storage import CorruptFileError, is_temporary, read_json
 
 __all__ = [
     "build_report",
@@ -252,7 +252,7 @@ def _summary(folders, sessions, results, settings, methods, num_failed, config) 
 
 
 def _write_text(path: Path, text: str) -> None:
-    from birl.experiments.storage import atomic_write
+    from birl.storage import atomic_write
 
     def write(tmp):
         Path(tmp).write_text(text, encoding="utf-8")

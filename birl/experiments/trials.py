@@ -33,8 +33,8 @@ import numpy as np
 
 from birl._validate import check_int
 from birl.domains import objectworld
-from birl.experiments.checkpoint import _problem_fingerprint
 from birl.experiments.methods import TrialResult, get_method
+from birl.inference.checkpoint import problem_fingerprint
 from birl.models import Demonstrations, Problem
 from birl.reports import learning_metrics
 
@@ -131,7 +131,7 @@ def metrics_problem(problem: Problem) -> Problem:
     object; the thesis world's MDP is the same for every placement of a setting, so sharing
     the object makes the metrics of a sweep compile once per setting and process.
     """
-    key = _problem_fingerprint(problem.replace(features=None))
+    key = problem_fingerprint(problem.replace(features=None))
     shared = _METRIC_PROBLEMS.get(key)
     if shared is None:
         if len(_METRIC_PROBLEMS) >= 16:

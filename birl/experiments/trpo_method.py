@@ -10,8 +10,10 @@ posterior and a TRPO solve runs only for the proposals that pass, with the secon
 that keeps the TRPO posterior invariant (:class:`birl.inference.DelayedAcceptance`,
 Christen & Fox 2005).
 
-A trial runs ``num_chains`` chains from random lattice points one after another
-(``MCMC(..., chain_method="sequential")``), reports the worst-state rank-normalised R-hat
+A trial runs ``num_chains`` chains from random lattice points one after another through the
+sampling layer's :func:`birl.inference.converge.run_mcmc_until_converged` (one round of
+``num_samples``; with ``converge=True`` extended, doubling, until the chains have mixed or
+``max_samples``), reports the worst-state rank-normalised R-hat
 and the least bulk ESS against the PolicyWalk thresholds (1.05, 400), the share of proposals
 that reached the second stage and the TRPO solves per 1,000 proposals, and — beside the
 posterior-mean reward's ILE that every method gets — the ILE of the TRPO policy itself: a
@@ -54,34 +56,33 @@ def _trpo_policy_ile(world, solver, problem, reward_mean, seed: int) -> dict:
 
 def trpo_trial(world, demos: Demonstrations, rng_key, config: BIRLConfig, solver) -> TrialResult:
     """One ``birl-trpo`` trial (module docstring): delayed-acceptance chains on ``Q_TRPO``."""
-    from numpyro.infer import MCMC
-
     from birl.inference import DelayedAcceptance
+    from birl.inference.converge import run_mcmc_until_converged
 
     start = time.perf_counter()
     problem = world.problem
     kernel = DelayedAcceptance(birl_model, trpo_solver=solver, step_size=config.step_size)
-    mcmc = MCMC(
-        kernel,
-        num_warmup=config.num_warmup,
-        num_samples=config.num_samples,
-        num_chains=config.num_chains,
-        thinning=config.thinning,
-        chain_method="sequential",
-        progress_bar=False,
-    )
     chain_key, solve_key = jax.random.split(rng_key)
-    mcmc.run(
-        chain_key,
+    out = run_mcmc_until_converged(
+        kernel,
         problem,
         demos,
+        rng_key=chain_key,
+        num_warmup=config.num_warmup,
+        num_samples=config.num_samples,
+        max_samples=config.max_samples if config.converge else config.num_samples,
+        num_chains=config.num_chains,
+        thinning=config.thinning,
+        rhat_max=config.rhat_max,
+        ess_min=config.ess_min,
+        extra_fields=("passed_first", "trpo_solved", "accept_prob", "is_accepted"),
+        warn=False,
         prior=config.prior,
         r_max=config.r_max,
         alpha=config.alpha,
-        extra_fields=("passed_first", "trpo_solved", "accept_prob", "is_accepted"),
     )
-    draws = np.asarray(mcmc.get_samples(group_by_chain=True)["reward"], dtype=np.float64)
-    extra = mcmc.get_extra_fields(group_by_chain=True)
+    draws = np.asarray(out.run.reward, dtype=np.float64)
+    extra = out.run.sample_stats
     passed = np.asarray(extra["passed_first"])
     summary = summarise_convergence(draws, rhat_max=config.rhat_max, ess_min=config.ess_min)
     reward = draws.reshape(-1, draws.shape[-1]).mean(axis=0)

@@ -6,7 +6,7 @@ conversion or diagnostic first needs it, and figures use ``matplotlib.figure.Fig
 without ``pyplot`` (no display).
 """
 
-from birl.reports.arviz_io import (
+from birl.inference.arviz_io import (
     SAMPLE_STATS_NAMES,
     arviz_major_version,
     get_group,

@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
-from birl.reports.arviz_io import _arviz, _is_mcmc, get_group, to_inference_data
+from birl.inference.arviz_io import _arviz, _is_mcmc, get_group, to_inference_data
 
 __all__ = ["DIAGNOSTIC_COLUMNS", "DiagnosticsTable", "diagnostics_table", "run_diagnostics"]
 

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-from birl.reports.arviz_io import posterior_reward
+from birl.inference.arviz_io import posterior_reward
 from birl.reports.metrics import policy_trajectory
 
 __all__ = [

@@ -9,7 +9,7 @@
 * :func:`uncertainty_map_figure` — the posterior standard deviation, the HDI's lower and
   upper bounds and its width on an ``n × n`` grid world.
 
-The ArviZ calls go through :mod:`birl.reports.arviz_io`, which speaks to ArviZ 0.x and 1.x.
+The ArviZ calls go through :mod:`birl.inference.arviz_io`, which speaks to ArviZ 0.x and 1.x.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from birl.reports.arviz_io import _arviz, get_group
+from birl.inference.arviz_io import _arviz, get_group
 from birl.reports.diagnostics import _as_idata
 from birl.reports.figures import _draw_objects, _heat, _save, object_rows
 

@@ -1,19 +1,27 @@
-"""ArviZ conversion of PolicyWalk runs, and NetCDF storage.
+"""ArviZ conversion of PolicyWalk runs, and NetCDF storage (part of the sampling layer).
 
-A finished ``numpyro.infer.MCMC`` run of :class:`birl.inference.PolicyWalk` becomes an ArviZ
-object with
+A finished ``numpyro.infer.MCMC`` run becomes an ArviZ object through ArviZ's own
+``from_numpyro`` (which adds the ``log_likelihood`` group — one value per draw of the
+model's ``"demonstrations"`` site — and ``observed_data``), completed with what it lacks:
 
-* ``posterior``: ``reward`` with dims ``(chain, draw, state)``;
+* ``posterior``: ``reward`` with dims ``(chain, draw, state)`` (``from_numpyro`` would call
+  the dimension ``reward_dim_0``);
 * ``sample_stats``: the kernel's extra fields, named after ArviZ's conventions where one
   exists (``accept_prob`` → ``acceptance_rate``; ``lp``, ``is_accepted`` unchanged) and kept
   as they are otherwise (``solver_called``, ``num_switches``, ``num_solver_calls``);
-* optionally ``observed_data`` (the demonstrations) and ``constant_data``.
+* optionally the demonstrations (``observed_data``: ``demo_states``, ``demo_actions``) and
+  ``constant_data``.
 
-ArviZ changed its data structure in 1.0: ArviZ 0.x returns an ``az.InferenceData`` from
-``az.from_dict(posterior=..., sample_stats=...)``; ArviZ 1.x (``arviz_base``) returns an
-``xarray.DataTree`` from ``az.from_dict({"posterior": ..., "sample_stats": ...})``. The small
-layer below picks the call by ArviZ's major version; the rest of ``birl.reports`` reads
-groups through :func:`get_group`, which understands both.
+Draws that are not an MCMC object (the arrays of :func:`birl.inference.run_policywalk` and
+:func:`birl.inference.run_until_converged`, saved draws) go through ``from_dict`` with the same
+names and dimensions; they have no ``log_likelihood`` group (the model and its arguments are
+not part of those results).
+
+ArviZ changed its data structure in 1.0: ArviZ 0.x returns an ``az.InferenceData``
+(``az.from_dict(posterior=..., sample_stats=...)``, ``az.from_numpyro(mcmc)``); ArviZ 1.x
+(``arviz_base``) returns an ``xarray.DataTree`` (``az.from_dict({"posterior": ...})``,
+``az.from_numpyro(mcmc)``). The small layer below picks the call by ArviZ's major version;
+the rest of the package reads groups through :func:`get_group`, which understands both.
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ import numpy as np
 import xarray as xr
 
 __all__ = [
+    "LOG_LIKELIHOOD_BUDGET",
     "SAMPLE_STATS_NAMES",
     "arviz_major_version",
     "get_group",
@@ -38,6 +47,9 @@ __all__ = [
 
 SAMPLE_STATS_NAMES = {"accept_prob": "acceptance_rate", "lp": "lp", "is_accepted": "is_accepted"}
 """Kernel extra field → ArviZ ``sample_stats`` name (other fields keep their names)."""
+
+LOG_LIKELIHOOD_BUDGET = 5 * 10**7
+"""Largest ``draws·S²`` for which :func:`to_inference_data` adds ``log_likelihood`` by default."""
 
 _DEFAULT_DIMS = {
     "reward": ["state"],
@@ -68,6 +80,56 @@ class _ArviZ:
         if self.major >= 1:
             return self.module.from_dict(groups, coords=coords, dims=dims)
         return self.module.from_dict(**groups, coords=coords, dims=dims)
+
+    def from_numpyro(self, mcmc, *, coords: dict, dims: dict, log_likelihood: bool):
+        """``from_numpyro(mcmc)``, or ``None`` when this ArviZ has no such converter."""
+        convert = getattr(self.module, "from_numpyro", None)
+        if convert is None:
+            return None
+        return convert(mcmc, coords=coords, dims=dims, log_likelihood=log_likelihood)
+
+    def drop_empty(self, idata, name: str):
+        """``idata`` without the zero-size variables of group ``name`` (the group goes when
+        nothing is left): ``from_numpyro`` stores the ``"demonstrations"`` factor's empty
+        ``obs`` as observed data."""
+        group = get_group(idata, name)
+        if group is None:
+            return idata
+        empty = [v for v in group.data_vars if group[v].size == 0]
+        if not empty:
+            return idata
+        kept = group.drop_vars(empty)
+        if self.major >= 1:
+            if kept.data_vars:
+                idata[name] = xr.DataTree(kept)
+            else:
+                del idata[name]
+        elif kept.data_vars:
+            setattr(idata, name, kept)
+        else:
+            delattr(idata, name)
+        return idata
+
+    def with_groups(self, idata, groups: dict, *, coords: dict, dims: dict):
+        """``idata`` with the datasets of ``groups`` merged into (or added as) its groups."""
+        extra = self.from_dict(groups, coords=coords, dims=dims)
+        if self.major >= 1:
+            for name in extra.children:
+                new = extra[name].to_dataset()
+                if name in idata.children:
+                    new = idata[name].to_dataset().drop_vars(list(new.data_vars), errors="ignore")
+                    new = new.merge(extra[name].to_dataset())
+                idata[name] = xr.DataTree(new)
+            return idata
+        for name in extra.groups():
+            new = getattr(extra, name)
+            if name in idata.groups():
+                old = getattr(idata, name)
+                merged = old.drop_vars(list(new.data_vars), errors="ignore").merge(new)
+                setattr(idata, name, merged)
+            else:
+                idata.add_groups({name: new})
+        return idata
 
     def load(self, path: str):
         if self.major >= 1:
@@ -158,6 +220,7 @@ def to_inference_data(
     demos=None,
     coords: dict | None = None,
     dims: dict | None = None,
+    log_likelihood: bool | None = None,
 ):
     """ArviZ object of a PolicyWalk run (``InferenceData`` on ArviZ 0.x, ``DataTree`` on 1.x).
 
@@ -179,6 +242,12 @@ def to_inference_data(
     coords, dims : dict, optional
         ArviZ coordinates and dimension names, merged over the defaults
         (``reward`` → ``state``, ``state`` = 0..S-1).
+    log_likelihood : bool, optional
+        For an MCMC source: whether ``from_numpyro`` adds the ``log_likelihood`` group. It
+        re-runs the model on every draw (with its own ``Q*``: the exact solve, whichever
+        solver the chain used), vectorised over draws, which needs about ``draws·S²`` numbers
+        of memory; the default (``None``) adds it when that is at most
+        :data:`LOG_LIKELIHOOD_BUDGET`.
 
     Returns
     -------
@@ -194,7 +263,8 @@ def to_inference_data(
     >>> list(get_group(idata, "sample_stats").data_vars)
     ['acceptance_rate']
     """
-    if _is_mcmc(source):
+    mcmc = source if _is_mcmc(source) else None
+    if mcmc is not None:
         posterior = {k: np.asarray(v) for k, v in source.get_samples(group_by_chain=True).items()}
         stats = {k: np.asarray(v) for k, v in source.get_extra_fields(group_by_chain=True).items()}
         stats = _rename_stats(stats)
@@ -248,7 +318,24 @@ def to_inference_data(
     if "reward" in posterior:
         all_coords["state"] = np.arange(posterior["reward"].shape[-1])
     all_coords.update(dict(coords or {}))
-    return _arviz().from_dict(groups, coords=all_coords, dims=all_dims)
+    az = _arviz()
+    if mcmc is not None:
+        if log_likelihood is None:
+            size = int(np.prod(shapes["reward"])) if "reward" in shapes else 0
+            n = posterior["reward"].shape[-1] if "reward" in posterior else 0
+            log_likelihood = size * n * n <= LOG_LIKELIHOOD_BUDGET
+        idata = az.from_numpyro(
+            mcmc, coords=all_coords, dims=all_dims, log_likelihood=bool(log_likelihood)
+        )
+        if idata is not None:
+            idata = az.drop_empty(idata, "observed_data")
+            # from_numpyro has the posterior, its own sample stats and observed data; add the
+            # kernel's renamed fields (and any replacements), the demonstrations and constants.
+            extra = {k: v for k, v in groups.items() if k != "posterior"}
+            if not extra:
+                return idata
+            return az.with_groups(idata, extra, coords=all_coords, dims=all_dims)
+    return az.from_dict(groups, coords=all_coords, dims=all_dims)
 
 
 def posterior_reward(source, var_name: str = "reward") -> np.ndarray:

@@ -10,7 +10,7 @@ first round draws ``num_samples`` iterations per chain; each further round doubl
 length (so the last check's draws are at least half of all draws). The result records which
 criterion stopped the run and the diagnostics of every check.
 
-The chains are the compiled program of :func:`birl.experiments.checkpoint.run_policywalk`
+The chains are the compiled program of :func:`birl.inference.checkpoint.run_policywalk`
 (one compilation per shape, options and block size: every round and every later run of
 the same shapes reuses it), driven round by round.
 """
@@ -26,7 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from birl.experiments.checkpoint import (
+from birl.inference import ExactSolver
+from birl.inference.checkpoint import (
     PolicyWalkRun,
     _check_run_inputs,
     _compiled,
@@ -34,11 +35,10 @@ from birl.experiments.checkpoint import (
     _demo_leaves,
     _kernel_options,
 )
-from birl.inference import ExactSolver
 from birl.inference.convergence import ConvergenceSummary, summarise_convergence
 from birl.models import Demonstrations, Problem
 
-__all__ = ["ConvergedRun", "NotConvergedWarning", "run_until_converged"]
+__all__ = ["ConvergedRun", "NotConvergedWarning", "run_mcmc_until_converged", "run_until_converged"]
 
 
 class NotConvergedWarning(UserWarning):
@@ -100,7 +100,7 @@ def run_until_converged(
     Parameters
     ----------
     model, problem, demos
-        As :func:`birl.experiments.checkpoint.run_policywalk`.
+        As :func:`birl.inference.checkpoint.run_policywalk`.
     rng_key : jax.Array
         Chain ``c`` starts from ``jax.random.split(rng_key, num_chains)[c]``.
     num_warmup : int
@@ -235,4 +235,135 @@ def run_until_converged(
         num_samples=done,
         history=tuple(history),
         step_size=np.stack([np.asarray(st.steps) for st in states]),
+    )
+
+
+def run_mcmc_until_converged(
+    kernel,
+    problem: Problem,
+    demos: Demonstrations,
+    *,
+    rng_key,
+    num_warmup: int = 500,
+    num_samples: int = 1000,
+    max_samples: int = 8000,
+    num_chains: int = 4,
+    thinning: int = 1,
+    rhat_max: float = 1.05,
+    ess_min: float = 400,
+    extra_fields: tuple = (),
+    warn: bool = True,
+    callback: Callable[[int, ConvergenceSummary], None] | None = None,
+    **model_kwargs,
+) -> ConvergedRun:
+    """:func:`run_until_converged` for any NumPyro kernel of the package (e.g.
+    :class:`birl.inference.DelayedAcceptance`), through ``numpyro.infer.MCMC``.
+
+    The chains (``chain_method="sequential"``, chain ``c`` from
+    ``jax.random.split(rng_key, num_chains)[c]``, as ``MCMC`` does) run ``num_warmup`` then
+    ``num_samples`` iterations; while the worst R-hat exceeds ``rhat_max`` or the least bulk
+    ESS is under ``ess_min``, every chain is extended from its last state
+    (``mcmc.post_warmup_state = mcmc.last_state``) by as many iterations again as it has
+    (doubling), up to ``max_samples`` per chain. A single round
+    (``max_samples == num_samples``) gives exactly the draws of one ``MCMC.run``.
+
+    Parameters
+    ----------
+    kernel : numpyro.infer.mcmc.MCMCKernel
+        A kernel whose model's first two arguments are ``problem`` and ``demos``; its
+        ``"reward"`` (and ``"alpha"``, if sampled) draws are checked.
+    extra_fields : tuple of str
+        Fields recorded beside the kernel's default ones (``accept_prob`` is always kept).
+    Other parameters
+        As :func:`run_until_converged`.
+
+    Returns
+    -------
+    ConvergedRun
+        ``run.acceptance_rate`` is the mean ``accept_prob`` of the recorded iterations;
+        ``run.num_solver_calls`` the sum of ``trpo_solved`` (or ``solver_called``) when
+        recorded, else zeros; ``step_size`` the kernel's ``step_size`` in every state.
+    """
+    from numpyro.infer import MCMC
+
+    start = time.perf_counter()
+    _check_run_inputs(problem, demos)
+    num_warmup = _count("num_warmup", num_warmup, 0)
+    num_samples = _count("num_samples", num_samples, 1)
+    max_samples = _count("max_samples", max_samples, 1)
+    num_chains = _count("num_chains", num_chains, 2)
+    thinning = _count("thinning", thinning, 1)
+    if num_samples % thinning:
+        raise ValueError(f"num_samples ({num_samples}) must be a multiple of thinning ({thinning})")
+    if max_samples < num_samples:
+        raise ValueError(
+            f"max_samples ({max_samples}) must be at least num_samples ({num_samples})"
+        )
+    fields = tuple(dict.fromkeys(("accept_prob", *extra_fields)))
+    mcmc = MCMC(
+        kernel,
+        num_warmup=num_warmup,
+        num_samples=num_samples,
+        num_chains=num_chains,
+        thinning=thinning,
+        chain_method="sequential",
+        progress_bar=False,
+    )
+    mcmc.run(rng_key, problem, demos, extra_fields=fields, **model_kwargs)
+    parts = [(mcmc.get_samples(group_by_chain=True), mcmc.get_extra_fields(group_by_chain=True))]
+    done, history = num_samples, []
+    while True:
+        draws = {k: np.concatenate([np.asarray(p[0][k]) for p in parts], 1) for k in parts[0][0]}
+        reward, alpha = draws["reward"], draws.get("alpha")
+        summary = summarise_convergence(
+            _draws_for_check(reward, alpha), rhat_max=rhat_max, ess_min=ess_min
+        )
+        history.append((done, summary.rhat_max, summary.ess_bulk_min))
+        if callback is not None:
+            callback(done, summary)
+        if summary.converged:
+            stopped = "converged"
+            break
+        blocks = min(done, max_samples - done) // num_samples
+        if blocks < 1:
+            stopped = "cap"
+            break
+        mcmc.num_samples = blocks * num_samples
+        mcmc.post_warmup_state = mcmc.last_state
+        mcmc.run(mcmc.post_warmup_state.rng_key, problem, demos, extra_fields=fields,
+                 **model_kwargs)  # fmt: skip
+        parts.append(
+            (mcmc.get_samples(group_by_chain=True), mcmc.get_extra_fields(group_by_chain=True))
+        )
+        done += blocks * num_samples
+    stats = {k: np.concatenate([np.asarray(p[1][k]) for p in parts], 1) for k in parts[0][1]}
+    solved = stats.get("trpo_solved", stats.get("solver_called"))
+    n = problem.num_states
+    step = float(getattr(kernel, "step_size", np.nan))
+    run = PolicyWalkRun(
+        reward=reward,
+        alpha=alpha,
+        sample_stats=stats,
+        acceptance_rate=np.asarray(stats["accept_prob"], float).mean(axis=1),
+        num_solver_calls=(
+            np.zeros(num_chains, int) if solved is None else np.asarray(solved).sum(axis=1)
+        ),
+        num_iterations=np.full(num_chains, num_warmup + done),
+        resumed_iterations=0,
+        wall_time=time.perf_counter() - start,
+    )
+    if stopped == "cap" and warn:
+        warnings.warn(
+            f"{type(kernel).__name__} posterior {summary.message()} after {done} iterations per "
+            f"chain (max_samples={max_samples}); its figures are not a converged posterior",
+            NotConvergedWarning,
+            stacklevel=2,
+        )
+    return ConvergedRun(
+        run=run,
+        summary=summary,
+        stopped_by=stopped,
+        num_samples=done,
+        history=tuple(history),
+        step_size=np.full((num_chains, n), step),
     )

@@ -5,7 +5,7 @@
 
 * **Checkpoints.** The chain runs in blocks of ``checkpoint_every`` recorded draws. After each
   block the draws so far and the kernel's state (a NamedTuple of arrays) are written to one
-  ``.npz`` file atomically (:mod:`birl.experiments.storage`). Killed at any moment and started
+  ``.npz`` file atomically (:mod:`birl.storage`). Killed at any moment and started
   again with the same arguments, the run continues from the last block: no draw is lost or
   repeated, and the final draws are bitwise those of an uninterrupted run, because every
   iteration is computed by the same compiled step from the same state.
@@ -36,15 +36,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from birl.experiments.storage import atomic_write_npz, read_npz
 from birl.inference import ExactSolver, PolicyWalk, policywalk_loop
 from birl.inference.policywalk_loop import ArrayDemonstrations, demo_leaves
 from birl.models import Demonstrations, Problem
 from birl.models.likelihood import _positive
+from birl.storage import atomic_write_npz, read_npz
 
 __all__ = ["CHECKPOINT_FORMAT", "PolicyWalkRun", "clear_compiled_cache", "run_policywalk"]
 
-CHECKPOINT_FORMAT = "birl.policywalk-checkpoint/2"
+CHECKPOINT_FORMAT = "birl.policywalk-checkpoint/3"
 """Format tag stored in every checkpoint file."""
 
 
@@ -71,8 +71,8 @@ class PolicyWalkRun(NamedTuple):
     """Seconds this call took (compilation included)."""
 
     def to_inference_data(self, **kwargs):
-        """ArviZ object of the draws (:func:`birl.reports.to_inference_data`)."""
-        from birl.reports import to_inference_data
+        """ArviZ object of the draws (:func:`birl.inference.arviz_io.to_inference_data`)."""
+        from birl.inference.arviz_io import to_inference_data
 
         draws = {"reward": self.reward}
         if self.alpha is not None:
@@ -101,7 +101,7 @@ def _digest(*parts) -> str:
     return h.hexdigest()
 
 
-def _problem_fingerprint(problem: Problem) -> str:
+def problem_fingerprint(problem: Problem) -> str:
     """Content hash of everything but ``info`` (free-form metadata no model reads)."""
     return _digest(
         problem.transition,
@@ -375,7 +375,7 @@ def run_policywalk(
             "model": f"{getattr(model, '__module__', '')}.{getattr(model, '__qualname__', '')}",
             "solver": _stable_repr(solver),
             "kernel": _stable_repr(sorted(options.items())),
-            "problem": _problem_fingerprint(problem),
+            "problem": problem_fingerprint(problem),
             "demos": _digest(*leaves),
             "model_kwargs": _kwargs_fingerprint(model_kwargs),
             "rng_key": _key_repr(rng_key),

@@ -132,8 +132,16 @@ def test_bad_kernel_arguments_are_rejected():
     for step in (0.0, -0.1, float("nan")):
         with pytest.raises(ValueError, match="step_size must be a positive number"):
             PolicyWalk(birl_model, solver=ExactSolver(), step_size=step)
-    with pytest.raises(TypeError, match="solver must implement init/propose/q_values"):
+    with pytest.raises(TypeError, match="solver must implement the PolicySolver protocol"):
         PolicyWalk(birl_model, solver=object(), step_size=0.1)
+
+    class NoCommit:  # init/propose/q_values only
+        def init(self, *a): ...
+        def propose(self, *a): ...
+        def q_values(self, *a): ...
+
+    with pytest.raises(TypeError, match="NoCommit has no commit\\(\\)"):
+        PolicyWalk(birl_model, solver=NoCommit(), step_size=0.1)
     kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.3, adapt_step_size=False)
     mcmc = MCMC(kernel, num_warmup=1, num_samples=1, progress_bar=False)
     with pytest.raises(ValueError, match=r"step_size 0.3 does not divide the prior box \[-1, 1\]"):

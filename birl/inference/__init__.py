@@ -1,11 +1,19 @@
-"""Solvers and the PolicyWalk MCMC kernel."""
+"""Solvers, the PolicyWalk MCMC kernels and the sampling layer (resumable, convergence-driven
+runs and their ArviZ conversion).
+
+Imports only :mod:`birl.models` (never domains, reports or experiments); torch only through the
+TRPO optimiser, loaded on first use of a TRPO name.
+"""
 
 from birl.inference.convergence import ess_bulk, rank_normalised_rhat, summarise_convergence
 from birl.inference.nuts import NUTSRun, differentiable_q, nuts_model, run_nuts
 from birl.inference.policywalk import (
+    KernelState,
     PolicyWalk,
+    PolicyWalkAlgorithm,
     PolicyWalkInfo,
     PolicyWalkState,
+    build_policywalk,
     dual_averaging,
     policywalk_kernel,
     policywalk_step,
@@ -22,13 +30,16 @@ from birl.inference.solvers import (
 __all__ = [
     "ExactPolicyState",
     "ExactSolver",
+    "KernelState",
     "NUTSRun",
     "PolicySolver",
     "PolicyWalk",
+    "PolicyWalkAlgorithm",
     "PolicyWalkInfo",
     "PolicyWalkState",
     "ShiftSolver",
     "SolveInfo",
+    "build_policywalk",
     "differentiable_q",
     "dual_averaging",
     "ess_bulk",
@@ -61,3 +72,19 @@ from birl.inference.delayed_acceptance import (  # noqa: E402
 )
 
 __all__ += ["DAInfo", "DAState", "DelayedAcceptance", "delayed_acceptance"]
+
+# The sampling layer: resumable, checkpointed chains and the convergence-driven run helper.
+from birl.inference.checkpoint import PolicyWalkRun, run_policywalk  # noqa: E402
+from birl.inference.converge import (  # noqa: E402
+    ConvergedRun,
+    NotConvergedWarning,
+    run_until_converged,
+)
+
+__all__ += [
+    "ConvergedRun",
+    "NotConvergedWarning",
+    "PolicyWalkRun",
+    "run_policywalk",
+    "run_until_converged",
+]

@@ -1,7 +1,7 @@
 """Delayed-acceptance PolicyWalk: the exact lifted solver screens, TRPO decides.
 
 Christen & Fox (2005). The target is the TRPO posterior on the reward lattice,
-``π(R) ∝ p(R) p(D | α Q_TRPO(R))`` (:class:`birl.inference.trpo.TRPOSolver`); a TRPO solve
+``π(R) ∝ p(R) p(D | α Q_TRPO(R))`` (:class:`birl.inference.solvers.trpo.TRPOSolver`); a TRPO solve
 per proposal is expensive, while the exact lifted solver's posterior
 ``π₁(R) ∝ p(R) p(D | α Q*(R))`` is cheap (rank-1 updates, a few policy switches) and close
 to it. One step from ``R``:
@@ -28,7 +28,7 @@ state, so the only host calls are stage 2's.
 The kernel is a pair of pure functions, :func:`delayed_acceptance` → ``(init, step)`` with
 ``step(rng_key, state) -> (state, info)``, and a thin ``numpyro`` adapter,
 :class:`DelayedAcceptance`. The TRPO side needs only ``q_callback(problem, reward, seed)``
-and ``seed_from_key(key)`` (:class:`~birl.inference.trpo.TRPOSolver`); this module does not
+and ``seed_from_key(key)`` (:class:`~birl.inference.solvers.trpo.TRPOSolver`); this module does not
 import torch.
 
 References
@@ -51,6 +51,7 @@ from numpyro.distributions import constraints
 from numpyro.infer.mcmc import MCMCKernel
 from numpyro.infer.util import log_density
 
+from birl.inference.policywalk_core import KernelState
 from birl.inference.solvers.exact import ExactSolver
 from birl.models.problem import Problem
 
@@ -73,7 +74,8 @@ class DAInfo(NamedTuple):
 
 
 class DAState(NamedTuple):
-    """State of a delayed-acceptance chain (arrays only)."""
+    """State of a delayed-acceptance chain (arrays only; the key and the last :class:`DAInfo`
+    are kept beside it by :class:`DelayedAcceptance`, in a ``KernelState``)."""
 
     i: jax.Array
     """() int32 — iteration number."""
@@ -93,27 +95,6 @@ class DAState(NamedTuple):
     """() int32 — proposals that reached stage 2 (cumulative)."""
     num_trpo_solves: jax.Array
     """() int32 — TRPO solves, the initial one included (cumulative)."""
-    rng_key: jax.Array
-    """The chain's PRNG key (used by :class:`DelayedAcceptance`)."""
-    info: DAInfo
-    """What the last step did."""
-
-    # numpyro reads extra fields as attributes of the state.
-    @property
-    def accept_prob(self):
-        return self.info.accept_prob
-
-    @property
-    def is_accepted(self):
-        return self.info.is_accepted
-
-    @property
-    def passed_first(self):
-        return self.info.passed_first
-
-    @property
-    def trpo_solved(self):
-        return self.info.trpo_solved
 
 
 def delayed_acceptance(*, problem: Problem, trpo_solver, log_density_fn, step_size: float,
@@ -125,7 +106,7 @@ def delayed_acceptance(*, problem: Problem, trpo_solver, log_density_fn, step_si
     problem : Problem
     trpo_solver
         Gives ``q_callback(problem, reward, seed) -> (Q (S, K), solved)`` and
-        ``seed_from_key(key)`` (:class:`~birl.inference.trpo.TRPOSolver`).
+        ``seed_from_key(key)`` (:class:`~birl.inference.solvers.trpo.TRPOSolver`).
     log_density_fn : callable ``(reward (S,), q (S, K)) -> ()``
         The model's log density (prior and likelihood) given ``Q``.
     step_size : float
@@ -137,8 +118,9 @@ def delayed_acceptance(*, problem: Problem, trpo_solver, log_density_fn, step_si
 
     Returns
     -------
-    init : ``(rng_key, lattice (S,) int) -> DAState`` — the chain's seed from ``rng_key``, a
-        TRPO solve and an exact solve at ``R = δ·lattice``.
+    init : ``(rng_key, lattice (S,) int) -> DAState`` — the chain's seed from the first key of
+        ``jax.random.split(rng_key)``, a TRPO solve and an exact solve at ``R = δ·lattice``
+        (:class:`DelayedAcceptance` keeps the second key as the chain's key).
     step : ``(rng_key, DAState) -> (DAState, DAInfo)``, pure and jit-able (one host call,
         under a ``lax.cond``, for the proposals that pass stage 1).
 
@@ -178,13 +160,12 @@ def delayed_acceptance(*, problem: Problem, trpo_solver, log_density_fn, step_si
                 f"the initial reward δ·lattice must lie in the prior's box [{lower:g}, "
                 f"{upper:g}]; got {np.asarray(reward)}"
             )
-        key_seed, key_chain = jax.random.split(rng_key)
+        key_seed, _ = jax.random.split(rng_key)
         seed = jnp.asarray(trpo_solver.seed_from_key(key_seed), jnp.int32)
         ex = exact.init(problem, reward)
         lp_first = jnp.asarray(log_density_fn(reward, exact.q_values(problem, ex, reward)), dtype)
         q2, _ = trpo_solver.q_callback(problem, reward, seed)
         lp = jnp.asarray(log_density_fn(reward, q2), dtype)
-        zero, false = jnp.zeros((), dtype), jnp.array(False)
         return DAState(
             i=jnp.zeros((), jnp.int32),
             z={"reward": reward},
@@ -195,8 +176,6 @@ def delayed_acceptance(*, problem: Problem, trpo_solver, log_density_fn, step_si
             seed=seed,
             num_first_pass=jnp.zeros((), jnp.int32),
             num_trpo_solves=jnp.ones((), jnp.int32),
-            rng_key=key_chain,
-            info=DAInfo(zero, false, zero, false, false),
         )
 
     def step(rng_key, state: DAState):
@@ -243,7 +222,6 @@ def delayed_acceptance(*, problem: Problem, trpo_solver, log_density_fn, step_si
             lp=jnp.where(accept, lp, state.lp),
             num_first_pass=state.num_first_pass + passed.astype(jnp.int32),
             num_trpo_solves=state.num_trpo_solves + info.trpo_solved.astype(jnp.int32),
-            info=info,
         )
         return new, info
 
@@ -355,10 +333,13 @@ class DelayedAcceptance(MCMCKernel):
             lattice = jax.random.randint(key_init, (problem.num_states,), lo, hi + 1)
         else:
             lattice = jnp.zeros((problem.num_states,), jnp.int32)
-        return init(key, jnp.asarray(lattice, jnp.int32))
+        state = init(key, jnp.asarray(lattice, jnp.int32))
+        zero, false = jnp.zeros((), state.lp.dtype), jnp.array(False)
+        chain_key = jax.random.split(key)[1]  # init used the first
+        return KernelState(state, chain_key, DAInfo(zero, false, zero, false, false))
 
     def sample(self, state, model_args, model_kwargs):
         step = self._functions(model_args, model_kwargs)[-1]
         key, step_key = jax.random.split(state.rng_key)
-        new, _ = step(step_key, state)
-        return new._replace(rng_key=key)
+        new, info = step(step_key, state.state)
+        return KernelState(new, key, info)

@@ -31,27 +31,25 @@ and re-exports those names.
 
 from __future__ import annotations
 
-import math
-from functools import partial
-
 import jax
 import jax.numpy as jnp
-import numpy as np
-import numpyro
 from numpyro.infer.mcmc import MCMCKernel
-from numpyro.infer.util import compute_log_probs, log_density
 
+from birl.inference.policywalk_build import PolicyWalkAlgorithm, build_policywalk, empty_info
+from birl.inference.solvers.protocol import PolicySolver
 from birl.models.likelihood import _positive
-from birl.models.problem import Problem
 
 __all__ = [
     "DualAveragingState",
     "GaussianPrior",
     "GaussianPriorState",
+    "KernelState",
     "PRIOR_REFRESH",
     "PolicyWalk",
+    "PolicyWalkAlgorithm",
     "PolicyWalkInfo",
     "PolicyWalkState",
+    "build_policywalk",
     "dual_averaging",
     "gaussian_prior_delta",
     "policywalk_kernel",
@@ -65,6 +63,7 @@ from birl.inference.policywalk_core import (  # noqa: F401  (re-exported)
     DualAveragingState,
     GaussianPrior,
     GaussianPriorState,
+    KernelState,
     PolicyWalkInfo,
     PolicyWalkState,
     _bounds_from_site,
@@ -205,12 +204,14 @@ class PolicyWalk(MCMCKernel):
         target = _positive("target_accept_prob", target_accept_prob)
         if not target < 1:
             raise ValueError(f"target_accept_prob must lie in (0, 1); got {target_accept_prob}")
-        for name in ("init", "propose", "q_values"):
-            if not callable(getattr(solver, name, None)):
-                raise TypeError(
-                    f"solver must implement init/propose/q_values (e.g. ExactSolver()); "
-                    f"{type(solver).__name__} has no {name}()"
-                )
+        if not isinstance(solver, PolicySolver):
+            missing = [m for m in ("init", "propose", "commit", "q_values")
+                       if not callable(getattr(solver, m, None))]  # fmt: skip
+            raise TypeError(
+                f"solver must implement the PolicySolver protocol init/propose/commit/q_values "
+                f"(e.g. ExactSolver()); {type(solver).__name__} has no "
+                + ", ".join(f"{m}()" for m in missing)
+            )
         self._model = model
         self.solver = solver
         self.step_size = step
@@ -281,165 +282,74 @@ class PolicyWalk(MCMCKernel):
             self.max_step_size,
         )
 
-    # ------------------------------------------------------------------ helpers
-    @staticmethod
-    def _problem(model_args, model_kwargs) -> Problem:
-        problem = model_args[0] if model_args else model_kwargs.get("problem")
-        if not isinstance(problem, Problem):
-            hint = (
-                "; pass `model.problem()`, not the model"
-                if type(problem).__name__ == "MonteCarloTransitionModel"
-                else ""
-            )
-            raise TypeError(
-                "PolicyWalk expects the model's first argument to be a birl Problem; got "
-                f"{type(problem).__name__}{hint}"
-            )
-        return problem
-
-    def _log_density(
-        self, model_args, model_kwargs, reward, q, alpha=None, *, without_reward=False
-    ):
-        """The model's log density at ``reward`` (and ``alpha``); ``without_reward``: the
-        other sites only."""
-        kwargs = dict(model_kwargs or {})
-        kwargs["q_values"] = q
-        values = {"reward": reward} if alpha is None else {"reward": reward, "alpha": alpha}
-        if not without_reward:
-            return log_density(self._model, model_args, kwargs, values)[0]
-        # The reward site's log-prob is computed by numpyro but left unused: XLA drops it.
-        terms, _ = compute_log_probs(self._model, model_args, kwargs, values)
-        return sum((v for name, v in terms.items() if name != "reward"), start=0.0)
-
-    def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
-        model_kwargs = dict(model_kwargs or {})
-        if jnp.ndim(rng_key) > (0 if _is_typed_key(rng_key) else 1):
-            # chain_method="vectorized": one state per key, stacked along a leading axis.
-            states = [
-                self.init(k, num_warmup, init_params, model_args, model_kwargs) for k in rng_key
-            ]
-            return jax.tree.map(lambda *xs: jnp.stack(xs), *states)
-        problem = self._problem(model_args, model_kwargs)
-        key_trace, key_init, key_solver, key_alpha, rng_key = jax.random.split(rng_key, 5)
-        tr = numpyro.handlers.trace(numpyro.handlers.seed(self._model, key_trace)).get_trace(
-            *model_args, **model_kwargs
-        )
-        if "reward" not in tr or tr["reward"]["type"] != "sample":
-            raise ValueError("PolicyWalk needs a model with a sample site named 'reward'")
-        fn = tr["reward"]["fn"]
-        n = problem.num_states
-        if tuple(fn.shape()) != (n,):
-            raise ValueError(
-                f"the 'reward' site must have shape (S,) = ({n},); got {tuple(fn.shape())}"
-            )
-        dtype = problem.transition.dtype
-        lower, upper = _bounds_from_site(fn)
-        step = self.step_size
-        max_step = math.inf
-        if self.adapt_step_size:
-            span = _box_span(lower, upper)
-            max_step = span / 4 if self.max_step_size is None else self.max_step_size
-            step = min(step, max_step)
-        else:
-            _check_divides(step, lower, upper)
-        lo, hi = (
-            (math.ceil(lower / step - 1e-6), math.floor(upper / step + 1e-6))
-            if math.isfinite(lower)
-            else (-(np.iinfo(np.int32).max // 4), np.iinfo(np.int32).max // 4)
-        )
-        gaussian = getattr(self, "_gaussian_constants", None)
-        if gaussian is None:
-            gaussian = _gaussian_from_site(fn, n, dtype)
-        if init_params is not None and "reward" in init_params:
-            lattice = self._snap(init_params["reward"], n, lo, hi, step)
-        elif hi - lo < 10**6:
-            lattice = jax.random.randint(key_init, (n,), lo, hi + 1)
-        else:
-            draw = fn.sample(key_init)
-            lattice = jnp.round(draw / step)
-        lattice = jnp.asarray(lattice, jnp.int32)
-        steps = jnp.full((n,), step, dtype)
-        reward = steps * lattice.astype(dtype)
-        alpha = None
-        if "alpha" in tr and tr["alpha"]["type"] == "sample":
-            if init_params is not None and "alpha" in init_params:
-                alpha = jnp.asarray(init_params["alpha"], dtype)
-            else:  # over-dispersed start: a draw from the hyperprior
-                alpha = jnp.asarray(tr["alpha"]["fn"].sample(key_alpha), dtype)
-        sstate = self.solver.init(problem, reward, key_solver)
-        q = self.solver.q_values(problem, sstate, reward)
-        lp = jnp.asarray(self._log_density(model_args, model_kwargs, reward, q, alpha), dtype)
-        prior = None
-        if gaussian is not None:
-            # log N(R) := lp − (other sites), so that lp − log_prior is exactly their sum.
-            rest = self._log_density(
-                model_args, model_kwargs, reward, q, alpha, without_reward=True
-            )
-            u = _refresh_gaussian(gaussian, reward).u
-            prior = GaussianPriorState(u=u, log_prior=lp - jnp.asarray(rest, dtype))
-        da_init, _, _ = dual_averaging(self.target_accept_prob)
-        adaptation = None
-        if self.adapt_step_size:
-            adaptation = da_init(jnp.full((n if self.per_state else 1,), step, dtype))
-        alpha_adaptation = None
-        if alpha is not None:
-            alpha_adaptation = dual_averaging(ALPHA_TARGET_ACCEPT)[0](
-                jnp.full((1,), self.alpha_step_size, dtype)
-            )
-        z = jnp.zeros((), jnp.int32)
-        zero = jnp.zeros((), dtype)
-        values = {"reward": reward} if alpha is None else {"reward": reward, "alpha": alpha}
-        return PolicyWalkState(
-            i=z,
-            z=values,
-            lattice=lattice,
-            steps=steps,
-            solver_state=sstate,
-            lp=lp,
-            num_solver_calls=z,
-            rng_key=rng_key,
-            info=PolicyWalkInfo(zero, jnp.array(False), jnp.array(False), z, zero),
-            num_warmup=jnp.asarray(num_warmup, jnp.int32),
-            lower=jnp.asarray(lower, dtype),
-            upper=jnp.asarray(upper, dtype),
-            max_step=jnp.asarray(max_step, dtype),
-            adaptation=adaptation,
-            alpha_step=jnp.asarray(self.alpha_step_size, dtype),
-            alpha_adaptation=alpha_adaptation,
-            prior=prior,
-            gaussian=gaussian,
-        )
-
-    def _snap(self, reward, n, lo, hi, step):
-        r = np.asarray(reward, dtype=float)
-        if r.shape != (n,):
-            raise ValueError(f"init_params['reward'] must have shape ({n},); got {r.shape}")
-        k = np.round(r / step)
-        if np.any(np.abs(k * step - r) > 1e-6) or np.any((k < lo) | (k > hi)):
-            raise ValueError(
-                "init_params['reward'] must lie on the lattice step_size·k inside the prior's "
-                f"box [{lo * step:g}, {hi * step:g}]; got {r}"
-            )
-        return k
-
-    def sample(self, state, model_args, model_kwargs):
-        problem = self._problem(model_args, model_kwargs)
-        gauss = state.gaussian
-        step = partial(
-            policywalk_step,
-            problem=problem,
+    # ------------------------------------------------------------------ the pure kernel
+    @property
+    def options(self) -> dict:
+        """The keyword arguments of :func:`build_policywalk` this kernel was made with."""
+        return dict(
             solver=self.solver,
-            log_density_fn=lambda r, q, a: self._log_density(
-                model_args, model_kwargs, r, q, a, without_reward=gauss is not None
-            ),
-            per_state=self.per_state,
+            step_size=self.step_size,
+            adapt_step_size=self.adapt_step_size,
             target_accept_prob=self.target_accept_prob,
+            alpha_step_size=self.alpha_step_size,
+            max_step_size=self.max_step_size,
             redraw_prob=self.redraw_prob,
             shift_move=self.shift_move,
         )
+
+    def build(self, model_args, model_kwargs=None, *, model=None, gaussian_prior=None):
+        """``(init_fn, step_fn)`` of this kernel on the model's arguments
+        (:func:`build_policywalk`); ``model`` replaces the kernel's model (the compiled
+        programs pass one whose Gaussian reward site takes traced parameters)."""
+        return build_policywalk(
+            self._model if model is None else model,
+            tuple(model_args),
+            dict(model_kwargs or {}),
+            gaussian_prior=gaussian_prior,
+            **self.options,
+        )
+
+    def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
+        return self.init_with(rng_key, num_warmup, init_params, model_args, model_kwargs)
+
+    def init_with(
+        self, rng_key, num_warmup, init_params, model_args, model_kwargs, *, model=None,
+        gaussian_prior=None,
+    ):  # fmt: skip
+        """:meth:`init`, with :meth:`build`'s ``model`` and ``gaussian_prior``."""
+        if jnp.ndim(rng_key) > (0 if _is_typed_key(rng_key) else 1):
+            # chain_method="vectorized": one state per key, stacked along a leading axis.
+            states = [
+                self.init_with(
+                    k,
+                    num_warmup,
+                    init_params,
+                    model_args,
+                    model_kwargs,
+                    model=model,
+                    gaussian_prior=gaussian_prior,
+                )  # fmt: skip
+                for k in rng_key
+            ]
+            return jax.tree.map(lambda *xs: jnp.stack(xs), *states)
+        init_fn, _ = self.build(
+            model_args, model_kwargs, model=model, gaussian_prior=gaussian_prior
+        )
+        state = init_fn(rng_key, num_warmup, init_params)
+        chain_key = jax.random.split(rng_key, 5)[4]  # init_fn uses the first four
+        return KernelState(state, chain_key, empty_info(state.lp.dtype))
+
+    def sample(self, state, model_args, model_kwargs):
+        _, step_fn = self.build(model_args, model_kwargs)
+
+        def one(st):
+            key, step_key = jax.random.split(st.rng_key)
+            new, info = step_fn(step_key, st.state)
+            return KernelState(new, key, info)
+
         if jnp.ndim(state.i) > 0:  # chain_method="vectorized": a leading chain axis
-            return jax.vmap(step)(state)
-        return step(state)
+            return jax.vmap(one)(state)
+        return one(state)
 
 
 # ``MCMC(PolicyWalk(...), progress_bar=False)`` runs its chains by the compiled programs of

@@ -6,7 +6,8 @@ adaptation and the snap onto the lattice at the end of warm-up), a pure function
 arguments; :class:`PolicyWalkState` is what a chain carries and :class:`PolicyWalkInfo` what
 one step did. The NumPyro kernel :class:`birl.inference.PolicyWalk` wraps it (its docstring
 gives the detailed-balance argument) and :mod:`birl.inference.policywalk_loop` compiles it.
-This module imports nothing of the package beyond :mod:`birl.models`.
+This module imports nothing of the package beyond :mod:`birl.models` and the solver
+protocol (:mod:`birl.inference.solvers.protocol`).
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import numpy as np
 import numpyro.distributions as dist
 from jax import lax
 from numpyro.distributions import constraints
+
+from birl.inference.solvers.protocol import ShiftSolver
 
 ALPHA_TARGET_ACCEPT = 0.44
 """Acceptance rate the ``log α`` random walk adapts to during warm-up."""
@@ -145,7 +148,10 @@ class PolicyWalkInfo(NamedTuple):
 
 
 class PolicyWalkState(NamedTuple):
-    """State of a PolicyWalk chain (arrays only; the run's constants travel with it)."""
+    """State of a PolicyWalk chain (arrays only; the run's constants travel with it).
+
+    The chain's key and the last step's :class:`PolicyWalkInfo` are not part of it: a NumPyro
+    wrapper keeps them beside it in a :class:`KernelState`."""
 
     i: jax.Array
     """() int32 — iteration number."""
@@ -161,10 +167,6 @@ class PolicyWalkState(NamedTuple):
     """() — log density ``log p(R, α) + log p(D | R, α)`` of the current sample."""
     num_solver_calls: jax.Array
     """() int32 — re-solves since the chain started (cumulative)."""
-    rng_key: jax.Array
-    """The chain's PRNG key."""
-    info: PolicyWalkInfo
-    """What the last iteration did."""
     num_warmup: jax.Array
     """() int32 — warm-up iterations: the steps adapt while ``i < num_warmup``."""
     lower: jax.Array
@@ -184,31 +186,39 @@ class PolicyWalkState(NamedTuple):
     gaussian: GaussianPrior | None = None
     """The full-Gaussian prior's constants (data of the chain, not of the compiled step)."""
 
-    # numpyro reads extra fields as attributes of the state.
-    @property
-    def accept_prob(self):
-        return self.info.accept_prob
-
-    @property
-    def is_accepted(self):
-        return self.info.is_accepted
-
-    @property
-    def solver_called(self):
-        return self.info.solver_called
-
-    @property
-    def num_switches(self):
-        return self.info.num_switches
-
-    @property
-    def alpha_accept_prob(self):
-        return self.info.alpha_accept_prob
-
     @property
     def step_size(self):
         """() — the mean lattice step over states (the step itself when it is global)."""
         return jnp.mean(self.steps, axis=-1)
+
+
+class KernelState(NamedTuple):
+    """What a NumPyro ``MCMCKernel`` over a pure kernel carries between ``sample`` calls.
+
+    NumPyro gives ``sample`` no key, so the wrapper keeps the chain's key beside the pure
+    kernel's state, and the last step's info for NumPyro's extra fields. Attributes that are
+    not one of the three fields are read from ``state``, then from ``info`` (``z``, ``lp``,
+    ``accept_prob``, ``num_solver_calls``...): that is how NumPyro reads ``sample_field``
+    and the extra fields.
+    """
+
+    state: Any
+    """The pure kernel's state (e.g. :class:`PolicyWalkState`)."""
+    rng_key: jax.Array
+    """The chain's PRNG key: each step splits it into the next key and the step's key."""
+    info: Any
+    """What the last step did (e.g. :class:`PolicyWalkInfo`; zeros before the first step)."""
+
+    def __getattr__(self, name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        for part in (tuple.__getitem__(self, 0), tuple.__getitem__(self, 2)):
+            try:
+                return getattr(part, name)
+            except AttributeError:
+                continue
+        inner = type(tuple.__getitem__(self, 0)).__name__
+        raise AttributeError(f"{type(self).__name__} (of {inner}) has no attribute {name!r}")
 
 
 def _is_typed_key(key) -> bool:
@@ -283,18 +293,16 @@ def _refresh_gaussian(gauss: GaussianPrior, reward) -> GaussianPriorState:
     return GaussianPriorState(u=u, log_prior=gauss.log_norm - 0.5 * jnp.dot(x, u))
 
 
-#: Target acceptance rate of the ``log α`` random walk (one dimension: Roberts et al. 1997).
+def policywalk_step(state: KernelState, **kwargs) -> KernelState:
+    """One PolicyWalk iteration on a :class:`KernelState` (what the NumPyro wrapper drives).
 
-
-def policywalk_step(state: PolicyWalkState, **kwargs) -> PolicyWalkState:
-    """One PolicyWalk iteration on a state that carries its key (what numpyro drives).
-
-    Splits ``state.rng_key``, runs :func:`policywalk_kernel` and stores its info in the
-    state. Keyword arguments as :func:`policywalk_kernel`.
+    Splits ``state.rng_key`` into the next key and the step's key, runs
+    :func:`policywalk_kernel` on ``state.state`` and keeps its info. Keyword arguments as
+    :func:`policywalk_kernel`.
     """
     key, step_key = jax.random.split(state.rng_key)
-    new, info = policywalk_kernel(step_key, state, **kwargs)
-    return new._replace(rng_key=key, info=info)
+    new, info = policywalk_kernel(step_key, state.state, **kwargs)
+    return KernelState(new, key, info)
 
 
 def policywalk_kernel(
@@ -370,11 +378,7 @@ def policywalk_kernel(
     accept_prob = jnp.where(in_box, jnp.minimum(1.0, jnp.exp(lp - state.lp)), 0.0)
     accept_prob = jnp.where(jnp.isnan(accept_prob), 0.0, accept_prob).astype(dtype)
     accept = jax.random.uniform(k_acc, dtype=dtype) < accept_prob
-    commit = getattr(solver, "commit", None)
-    if commit is not None:
-        sstate = commit(problem, state.solver_state, prop, new_reward, accept)
-    else:  # a solver without ``commit`` returns its new state as the proposal
-        sstate = jax.tree.map(lambda a, b: jnp.where(accept, a, b), prop, state.solver_state)
+    sstate = solver.commit(problem, state.solver_state, prop, new_reward, accept)
     called = jnp.asarray(sinfo.solver_called) & in_box
     lattice = jnp.where(accept, lattice, state.lattice)
     reward = jnp.where(accept, new_reward, reward)
@@ -394,8 +398,8 @@ def policywalk_kernel(
     # the single-coordinate walk crawls along that direction; this symmetric move (all
     # states ±δ, on the lattice after warm-up) crosses it in O(box/δ) steps. A separate MH
     # kernel composed with the coordinate move: the target is unchanged.
-    shift = getattr(solver, "shift", None) if shift_move else None
-    if shift is not None and gaussian is None and not per_state:
+    if shift_move and isinstance(solver, ShiftSolver) and gaussian is None and not per_state:
+        shift = solver.shift
         k_shift, k_shift_acc = jax.random.split(k_alpha)
         k_alpha = jax.random.fold_in(k_alpha, 1)
         s_sign = jnp.where(jax.random.bernoulli(k_shift), 1, -1).astype(jnp.int32)
@@ -511,10 +515,7 @@ def _finish_warmup(state, due, problem, solver, log_density_fn, rng_key):
             sst, cur = c
             new = cur.at[s].set(target[s])
             prop, _, _ = solver.propose(problem, sst, new, s, new[s] - cur[s], rng_key)
-            commit = getattr(solver, "commit", None)
-            if commit is None:
-                return prop, new
-            return commit(problem, sst, prop, new, jnp.array(True)), new
+            return solver.commit(problem, sst, prop, new, jnp.array(True)), new
 
         sstate, reward = lax.fori_loop(0, n, move, (st.solver_state, reward))
         q = solver.q_values(problem, sstate, reward)

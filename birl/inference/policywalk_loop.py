@@ -1,6 +1,7 @@
 """PolicyWalk's compiled chain programs: one compilation per shape and static options.
 
-A chain is a loop of :func:`~birl.inference.policywalk.policywalk_step` calls. Compiled as a
+A chain is a loop of :meth:`birl.inference.PolicyWalk.sample` calls (the pure step of
+:func:`~birl.inference.build_policywalk` on the chain's state and key). Compiled as a
 closure over the problem and the demonstrations (what ``numpyro.infer.MCMC`` does: its
 ``fori_collect`` wraps a fresh ``jit`` around a fresh loop body on every ``run``), every run
 compiles it anew. Here the loop is one module-level program (:func:`collect`) whose static
@@ -28,7 +29,6 @@ GP prior on one problem shape share one compilation.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import functools
 import hashlib
@@ -249,15 +249,6 @@ def _gaussian_site(kernel, problem: Problem, demos, model_kwargs: dict):
     return None if gaussian is None else (site["fn"], gaussian)
 
 
-def _with_reward_site(kernel, fn, gaussian):
-    """A copy of ``kernel`` whose model draws ``reward`` from ``fn`` (with traced parameters)
-    and whose ``init`` takes the prior's constants from ``gaussian``."""
-    kernel = copy.copy(kernel)
-    kernel._model = _ReplaceSite(kernel.model, "reward", fn)
-    kernel._gaussian_constants = gaussian
-    return kernel
-
-
 class _ReplaceSite:
     """``model`` with the distribution of its sample site ``name`` replaced by ``fn``."""
 
@@ -356,11 +347,16 @@ def collect(
 def _init_program(spec, rng_key, problem_arrays, demo_arrays, num_warmup, site):
     kernel, kwargs, static = spec.value
     args = (_rebuild_problem(problem_arrays, static), ArrayDemonstrations(*demo_arrays))
-    if site is not None:  # a full-Gaussian reward site: its constants are arguments
-        (loc, scale_tril), gaussian = site
-        fn = dist.MultivariateNormal(loc, scale_tril=scale_tril)
-        kernel = _with_reward_site(kernel, fn, gaussian)
-    return kernel.init(rng_key, num_warmup, None, args, kwargs)
+    if site is None:
+        return kernel.init(rng_key, num_warmup, None, args, kwargs)
+    # A full-Gaussian reward site: its constants are arguments, and the model draws the
+    # reward from a distribution with those (traced) parameters.
+    (loc, scale_tril), gaussian = site
+    fn = dist.MultivariateNormal(loc, scale_tril=scale_tril)
+    model = _ReplaceSite(kernel.model, "reward", fn)
+    return kernel.init_with(
+        rng_key, num_warmup, None, args, kwargs, model=model, gaussian_prior=gaussian
+    )
 
 
 def init(kernel, rng_key, num_warmup, problem: Problem, demo_arrays, model_kwargs: dict):

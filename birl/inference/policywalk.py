@@ -112,8 +112,9 @@ class PolicyWalk(MCMCKernel):
         (its lattice points after warm-up) instead of moving it by ±δ (default 0.5; bounded
         priors only). The redraw is independent of the current value, so the mixture of the
         two proposals is still symmetric; it moves a state the data leave flat across the
-        whole box in one step, where ±δ needs ~(span/δ)² moves. On thesis setting 3 it
-        doubled the minimum bulk ESS per second. Only the ±δ moves drive the adaptation.
+        whole box in one step, where ±δ needs ~(span/δ)² moves (its effect on the ESS per
+        second is measured by ``benchmarks/ess.py``). Only the ±δ moves drive the
+        adaptation.
     shift_move : bool
         Follow every coordinate move by the shift move ``R ± δ·1`` (default ``True``; only
         with a solver that has ``shift``, a factorised prior and a global step).

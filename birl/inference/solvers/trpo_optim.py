@@ -17,8 +17,7 @@
    :func:`mlp_jacobian`), so each product is two matrix–vector products
    (:func:`gaussian_fisher_product`); the P × P Fisher is never formed. The generic double
    backprop ``F v = ∇_θ (∇_θ KL̄ · v)`` (:func:`fisher_vector_product`) gives the same
-   products (tested); with it a warm re-solve on thesis setting 2 took 0.158 s, against
-   0.041 s.
+   products (tested), about 4× slower on a warm re-solve (the changelog has the figures).
 4. Full step ``β x`` with ``β = sqrt(2 max_kl / xᵀ(F + λI)x)``; backtracking line search
    ``θ_old + ratio^k β x``, ``k = 0..max_backtracks−1``: the first step with
    ``KL̄ ≤ max_kl`` and ``L > L(θ_old)`` is accepted, else the policy stays.

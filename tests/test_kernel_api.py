@@ -113,3 +113,25 @@ def test_run_mcmc_until_converged_extends_until_mixed():
             max_samples=40, num_chains=2, ess_min=10_000, alpha=2.0,
         )  # fmt: skip
     assert capped.stopped_by == "cap" and capped.num_samples == 40
+
+
+def test_build_nuts_is_the_kernel_of_run_nuts():
+    from birl.inference import NUTSInfo, build_nuts, run_nuts
+
+    problem = _problem()
+    run = run_nuts(problem, DEMOS, rng_key=jax.random.key(5), num_warmup=30, num_samples=10,
+                   num_chains=1, alpha=2.0)  # fmt: skip
+    init, step, constrain = build_nuts(problem, DEMOS, num_warmup=30, alpha=2.0)
+    state = init(jax.random.split(jax.random.key(5), 1)[0])
+    step = jax.jit(step)
+    draws = []
+    for i in range(40):
+        state, info = step(state.rng_key, state)  # each step with the state's own key
+        if i >= 30:
+            draws.append(np.asarray(constrain(state)["reward"]))
+    assert isinstance(info, NUTSInfo)
+    np.testing.assert_allclose(np.stack(draws), run.reward[0], rtol=1e-4, atol=1e-5)
+    # a pure step: the same key and state give the same transition
+    a, _ = step(jax.random.key(1), state)
+    b, _ = step(jax.random.key(1), state)
+    np.testing.assert_array_equal(a.z["reward"], b.z["reward"])

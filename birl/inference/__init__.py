@@ -6,7 +6,15 @@ TRPO optimiser, loaded on first use of a TRPO name.
 """
 
 from birl.inference.convergence import ess_bulk, rank_normalised_rhat, summarise_convergence
-from birl.inference.nuts import NUTSRun, differentiable_q, nuts_model, run_nuts
+from birl.inference.nuts import (
+    NUTSAlgorithm,
+    NUTSInfo,
+    NUTSRun,
+    build_nuts,
+    differentiable_q,
+    nuts_model,
+    run_nuts,
+)
 from birl.inference.policywalk import (
     KernelState,
     PolicyWalk,
@@ -31,6 +39,8 @@ __all__ = [
     "ExactPolicyState",
     "ExactSolver",
     "KernelState",
+    "NUTSAlgorithm",
+    "NUTSInfo",
     "NUTSRun",
     "PolicySolver",
     "PolicyWalk",
@@ -39,6 +49,7 @@ __all__ = [
     "PolicyWalkState",
     "ShiftSolver",
     "SolveInfo",
+    "build_nuts",
     "build_policywalk",
     "differentiable_q",
     "dual_averaging",

@@ -16,7 +16,7 @@ import hashlib
 import time
 from collections import OrderedDict
 from functools import partial
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,8 +32,11 @@ from birl.models.likelihood import birl_model
 from birl.models.problem import Problem
 
 __all__ = [
+    "NUTSAlgorithm",
+    "NUTSInfo",
     "NUTSRun",
     "NUTS_SOLVERS",
+    "build_nuts",
     "differentiable_q",
     "expect_transpose",
     "nuts_model",
@@ -67,6 +70,10 @@ class _TracedDemonstrations(Demonstrations):
 
     def log_emission(self, problem):
         return self.emission
+
+    def validate(self, problem):
+        """Nothing to do: :func:`_traced_demos` validated the demonstrations it was built from
+        (a traced copy is checked once, not inside the compiled potential)."""
 
     def tree_flatten(self):
         return (self.states, self.actions, self.emission), None
@@ -139,6 +146,126 @@ class NUTSRun(NamedTuple):
         return self.samples["reward"]
 
 
+class NUTSInfo(NamedTuple):
+    """What one NUTS transition did (arrays only; ArviZ's sample-stat names)."""
+
+    accept_prob: jax.Array
+    """() — mean Metropolis acceptance over the trajectory's tree."""
+    diverging: jax.Array
+    """() bool — the trajectory diverged."""
+    num_steps: jax.Array
+    """() int — leapfrog steps."""
+    energy: jax.Array
+    """() — the Hamiltonian at the new state."""
+
+
+class NUTSAlgorithm(NamedTuple):
+    """NUTS on a BIRL posterior as pure functions (:func:`build_nuts`)."""
+
+    init: Any
+    """``(rng_key) -> HMCState`` — an over-dispersed start, the warm-up schedule set."""
+    step: Any
+    """``(rng_key, state) -> (HMCState, NUTSInfo)`` — one transition (adapting in warm-up)."""
+    constrain: Any
+    """``(state) -> dict`` — the state's sample in the model's space (``"reward"``, …)."""
+
+
+def _nuts_binder(problem, model_kwargs, settings, traced, rng_key):
+    """``bind(demos) -> NUTSAlgorithm``: the model initialised once on the concrete
+    demonstrations ``traced``; ``bind`` takes demonstrations of the same shapes (tracers
+    inside a compiled program) as the potential's argument."""
+    num_warmup, _, target, depth, dense, solver, radius = settings
+    model = partial(nuts_model, problem, solver=solver, **model_kwargs)
+    info, potential_fn_gen, postprocess_fn, _ = initialize_model(
+        rng_key, model, model_args=(traced,), dynamic_args=True
+    )
+    init_kernel, sample_kernel = hmc(potential_fn_gen=potential_fn_gen, algo="NUTS")
+    prototype = info.z
+    return partial(_bind, init_kernel, sample_kernel, postprocess_fn, prototype, settings)
+
+
+def _bind(init_kernel, sample_kernel, postprocess_fn, prototype, settings, demos):
+    num_warmup, _, target, depth, dense, _, radius = settings
+    args = (demos,)
+
+    def init(key):
+        k_init, k_chain = jax.random.split(key)
+        leaves, tree = jax.tree.flatten(prototype)
+        keys = jax.random.split(k_init, len(leaves))
+        z0 = jax.tree.unflatten(
+            tree,
+            [
+                jax.random.uniform(k, jnp.shape(x), jnp.result_type(x), -radius, radius)
+                for k, x in zip(keys, leaves)
+            ],
+        )
+        return init_kernel(
+            z0,
+            num_warmup,
+            dense_mass=dense,
+            target_accept_prob=target,
+            max_tree_depth=depth,
+            model_args=args,
+            rng_key=k_chain,
+        )
+
+    def step(key, state):
+        new = sample_kernel(state._replace(rng_key=key), model_args=args)
+        return new, NUTSInfo(new.accept_prob, new.diverging, new.num_steps, new.energy)
+
+    constrain = postprocess_fn(demos)
+    return NUTSAlgorithm(init, step, lambda state: constrain(state.z))
+
+
+def build_nuts(
+    problem: Problem,
+    demos: Demonstrations,
+    *,
+    rng_key=None,
+    num_warmup: int = 500,
+    target_accept_prob: float = 0.8,
+    max_tree_depth: int = 10,
+    dense_mass: bool = False,
+    solver: str = "iterative",
+    init_radius: float = 2.0,
+    **model_kwargs,
+) -> NUTSAlgorithm:
+    """NUTS on the BIRL posterior as pure ``(init, step, constrain)`` functions.
+
+    The same shape as :func:`birl.inference.build_policywalk`: ``init(rng_key) -> state``,
+    ``step(rng_key, state) -> (state, NUTSInfo)``, both jit-able; the state is numpyro's
+    ``HMCState`` (the step's key replaces the one it carries, so the step is a function of
+    its arguments). The kernel is numpyro's NUTS on :func:`nuts_model` (what
+    :func:`run_nuts` compiles end to end; driving ``step`` with each state's own
+    ``rng_key`` reproduces its chains). ``rng_key`` (default ``key(0)``) only seeds the
+    model's trace; ``model_kwargs`` are the model's (``prior``, ``r_max``, ``alpha``, …).
+
+    Examples
+    --------
+    >>> import jax, numpy as np
+    >>> from birl.models import Demonstrations, Problem
+    >>> T = np.zeros((2, 2, 2)); T[:, 0, 0] = 1.0; T[:, 1, 1] = 1.0
+    >>> p = Problem.from_tabular(T, gamma=0.9)
+    >>> d = Demonstrations(states=np.array([0, 1, 1]), actions=np.array([1, 1, 1]))
+    >>> init, step, constrain = build_nuts(p, d, num_warmup=10, alpha=5.0)
+    >>> state, info = jax.jit(step)(jax.random.key(1), init(jax.random.key(0)))
+    >>> constrain(state)["reward"].shape, bool(info.diverging)
+    ((2,), False)
+    """
+    if not isinstance(problem, Problem):
+        raise TypeError(f"build_nuts needs a birl Problem; got {type(problem).__name__}")
+    if not isinstance(demos, Demonstrations):
+        raise TypeError(f"build_nuts needs birl Demonstrations; got {type(demos).__name__}")
+    if solver not in NUTS_SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; expected one of {NUTS_SOLVERS}")
+    settings = (int(num_warmup), 0, float(target_accept_prob), int(max_tree_depth),
+                bool(dense_mass), solver, float(init_radius))  # fmt: skip
+    kwargs = dict(dict(prior="uniform", r_max=1.0, sigma=1.0, alpha=1.0, gp=None), **model_kwargs)
+    key = jax.random.key(0) if rng_key is None else rng_key
+    traced = _traced_demos(problem, demos)
+    return _nuts_binder(problem, kwargs, settings, traced, key)(traced)
+
+
 def _compiled_chains(problem, model_kwargs, settings, traced, keys):
     """``(chains, compile_time)``: the compiled program ``chains(keys, demos)`` for a problem,
     model, NUTS settings and number of chains (cached), and the seconds it took to build it."""
@@ -155,42 +282,20 @@ def _compiled_chains(problem, model_kwargs, settings, traced, keys):
         _CACHE.move_to_end(key)
         return _CACHE[key], 0.0
     start = time.perf_counter()
-    num_warmup, num_samples, target, depth, dense, solver, radius = settings
-    model = partial(nuts_model, problem, solver=solver, **model_kwargs)
-    info, potential_fn_gen, postprocess_fn, _ = initialize_model(
-        keys[0], model, model_args=(traced,), dynamic_args=True
-    )
-    init_kernel, sample_kernel = hmc(potential_fn_gen=potential_fn_gen, algo="NUTS")
-    prototype = info.z
+    num_warmup, num_samples = settings[:2]
+    bind = _nuts_binder(problem, model_kwargs, settings, traced, keys[0])
 
     def one_chain(key, demos):
-        k_init, k_chain = jax.random.split(key)
-        leaves, tree = jax.tree.flatten(prototype)
-        keys = jax.random.split(k_init, len(leaves))
-        z0 = jax.tree.unflatten(
-            tree,
-            [
-                jax.random.uniform(k, jnp.shape(x), jnp.result_type(x), -radius, radius)
-                for k, x in zip(keys, leaves)
-            ],
-        )
-        args = (demos,)
-        state = init_kernel(
-            z0,
-            num_warmup,
-            dense_mass=dense,
-            target_accept_prob=target,
-            max_tree_depth=depth,
-            model_args=args,
-            rng_key=k_chain,
-        )
-        state = lax.fori_loop(0, num_warmup, lambda i, s: sample_kernel(s, model_args=args), state)
-        constrain = postprocess_fn(demos)
+        # The NUTS functions of these (traced) demonstrations; each step with the state's
+        # own key, which is numpyro's sample_kernel exactly.
+        alg = bind(demos)
+        state = alg.init(key)
+        state = lax.fori_loop(0, num_warmup, lambda i, s: alg.step(s.rng_key, s)[0], state)
 
         def step(s, _):
-            s = sample_kernel(s, model_args=args)
-            stats = (s.diverging, s.num_steps, s.accept_prob, s.energy)
-            return s, (constrain(s.z), stats)
+            s, info = alg.step(s.rng_key, s)
+            stats = (info.diverging, info.num_steps, info.accept_prob, info.energy)
+            return s, (alg.constrain(s), stats)
 
         last, (draws, stats) = lax.scan(step, state, None, length=num_samples)
         adapt = last.adapt_state

@@ -494,7 +494,7 @@ def test_driving_birl_config_checks():
 
     with pytest.raises(ValueError, match="prior must be 'uniform' or 'gp'"):
         DrivingBIRLConfig(prior="laplace")
-    with pytest.raises(ValueError, match="num_chains must be >= 2"):
+    with pytest.raises(ValueError, match="num_chains must be an integer >= 2; got 1"):
         DrivingBIRLConfig(num_chains=1)
     with pytest.raises(ValueError, match=r"multiple of thinning \(10\) giving >= 4 draws"):
         DrivingBIRLConfig(num_samples=30, max_samples=30)

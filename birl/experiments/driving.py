@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from birl._validate import check_int
 from birl.domains.carfollowing import optimal_q_numpy
 from birl.models import Demonstrations, Problem
 
@@ -86,10 +87,8 @@ class DrivingBIRLConfig:
 
     def __post_init__(self):
         for name in ("num_samples", "max_samples", "thinning"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1; got {getattr(self, name)}")
-        if int(self.num_chains) < 2:
-            raise ValueError(f"num_chains must be >= 2 for R-hat; got {self.num_chains}")
+            check_int(name, getattr(self, name))
+        check_int("num_chains", self.num_chains, 2)  # R-hat needs two chains
         if self.num_samples % self.thinning or self.num_samples // self.thinning < 4:
             raise ValueError(
                 f"num_samples ({self.num_samples}) must be a multiple of thinning "
@@ -101,8 +100,7 @@ class DrivingBIRLConfig:
             )
         if self.prior not in ("uniform", "gp"):
             raise ValueError(f"prior must be 'uniform' or 'gp'; got {self.prior!r}")
-        if int(self.predictive_draws) < 0:
-            raise ValueError(f"predictive_draws must be >= 0; got {self.predictive_draws}")
+        check_int("predictive_draws", self.predictive_draws, 0)
 
 
 def thinning_for(num_samples: int, most: int = 10) -> int:

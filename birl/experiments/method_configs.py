@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from birl._validate import check_int, check_positive
 from birl.inference.gpirl_fit import GPIRLConfig
 
 __all__ = [
@@ -131,22 +132,15 @@ class BIRLConfig:
                 f"BIRLConfig.transition must be 'exact' or 'monte_carlo'; got {self.transition!r}"
             )
         for name in ("num_chains", "num_samples", "thinning", "samples_per_candidate"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"BIRLConfig.{name} must be an integer >= 1; got {v!r}")
-        if isinstance(self.num_warmup, bool) or not isinstance(self.num_warmup, int):
-            raise ValueError(f"BIRLConfig.num_warmup must be an integer; got {self.num_warmup!r}")
-        if self.num_warmup < 0:
-            raise ValueError(f"BIRLConfig.num_warmup must be >= 0; got {self.num_warmup}")
+            check_int(f"BIRLConfig.{name}", getattr(self, name))
+        check_int("BIRLConfig.num_warmup", self.num_warmup, 0)
         if self.num_samples % self.thinning:
             raise ValueError(
                 f"BIRLConfig.num_samples ({self.num_samples}) must be a multiple of thinning "
                 f"({self.thinning})"
             )
         for name in ("r_max", "step_size", "alpha"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
-                raise ValueError(f"BIRLConfig.{name} must be a positive number; got {v!r}")
+            check_positive(f"BIRLConfig.{name}", getattr(self, name))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -176,13 +170,8 @@ class NUTSConfig:
 
     def __post_init__(self):
         for name in ("num_chains", "num_samples", "max_tree_depth"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"NUTSConfig.{name} must be an integer >= 1; got {v!r}")
-        if isinstance(self.num_warmup, bool) or not isinstance(self.num_warmup, int):
-            raise ValueError(f"NUTSConfig.num_warmup must be an integer; got {self.num_warmup!r}")
-        if self.num_warmup < 0:
-            raise ValueError(f"NUTSConfig.num_warmup must be >= 0; got {self.num_warmup}")
+            check_int(f"NUTSConfig.{name}", getattr(self, name))
+        check_int("NUTSConfig.num_warmup", self.num_warmup, 0)
         if not 0.0 < self.target_accept_prob < 1.0:
             raise ValueError(
                 f"NUTSConfig.target_accept_prob must lie in (0, 1); got {self.target_accept_prob}"

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
+from birl._validate import check_int
 from birl.inference.arviz_io import posterior_reward
 from birl.reports.metrics import policy_trajectory
 
@@ -300,9 +301,7 @@ def reward_map_figure(
     -------
     matplotlib.figure.Figure
     """
-    n = int(n)
-    if n < 1:
-        raise ValueError(f"grid side n must be >= 1; got {n}")
+    n = check_int("grid side n", n)
     size = n * n
     r_true = np.asarray(true_reward, dtype=float)
     if r_true.shape != (size,):

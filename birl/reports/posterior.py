@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
+from birl._validate import check_int
 from birl.inference.arviz_io import _arviz, get_group
 from birl.reports.diagnostics import _as_idata
 from birl.reports.figures import _draw_objects, _heat, _save, object_rows
@@ -126,8 +127,7 @@ def worst_states(summary: pd.DataFrame, k: int = 10) -> pd.DataFrame:
             f"worst_states expects a state_summary table; missing columns {missing}, "
             f"got {list(summary.columns)}"
         )
-    if int(k) < 1:
-        raise ValueError(f"k must be a positive number of rows; got {k!r}")
+    check_int("k", k)
     order = summary.sort_values(["r_hat", "ess_bulk"], ascending=[False, True], na_position="last")
     return order.head(int(k)).reset_index(drop=True)
 
@@ -199,9 +199,7 @@ def uncertainty_map_figure(
     path : str or PathLike, optional
         Also save the figure there.
     """
-    n = int(n)
-    if n < 1:
-        raise ValueError(f"grid side n must be >= 1; got {n}")
+    n = check_int("grid side n", n)
     lo_name, hi_name = hdi_columns(hdi_prob)
     if summary is None:
         summary = state_summary(reward_samples, hdi_prob=hdi_prob)

@@ -71,6 +71,11 @@ def __getattr__(name):
         from birl.inference.solvers import trpo
 
         return getattr(trpo, name)
+    # The ArviZ conversion needs xarray: loaded on first access only.
+    if name == "to_inference_data":
+        from birl.inference.arviz_io import to_inference_data
+
+        return to_inference_data
     raise AttributeError(f"module 'birl.inference' has no attribute {name!r}")
 
 
@@ -89,6 +94,7 @@ from birl.inference.checkpoint import PolicyWalkRun, run_policywalk  # noqa: E40
 from birl.inference.converge import (  # noqa: E402
     ConvergedRun,
     NotConvergedWarning,
+    run_mcmc_until_converged,
     run_until_converged,
 )
 
@@ -96,6 +102,7 @@ __all__ += [
     "ConvergedRun",
     "NotConvergedWarning",
     "PolicyWalkRun",
+    "run_mcmc_until_converged",
     "run_policywalk",
     "run_until_converged",
 ]

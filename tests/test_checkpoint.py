@@ -196,6 +196,14 @@ def test_checkpoint_of_another_run_is_refused(tmp_path):
         run_policywalk(
             birl_model, problem, demos, checkpoint=path, **{**small, "num_samples": 6 * BLOCK}
         )
+    # a checkpoint of an older layout of the chain's state is refused, saying what to do
+    with np.load(path) as f:
+        old = {k: f[k] for k in f.files}
+    old["format"] = np.array("birl.policywalk-checkpoint/2")
+    np.savez(path, **old)
+    with pytest.raises(ValueError, match=r"another version of birl \(format "
+                       r"'birl.policywalk-checkpoint/2'.*delete it to start afresh"):  # fmt: skip
+        run_policywalk(birl_model, problem, demos, checkpoint=path, **small)
     path.write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="cannot read the checkpoint"):
         run_policywalk(birl_model, problem, demos, checkpoint=path, **small)

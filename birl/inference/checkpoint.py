@@ -253,7 +253,13 @@ def _load_checkpoint(path: Path, signature: str):
             f"the checkpoint {str(path)!r} has no run signature (format "
             f"{data.get('format')!r}; expected {CHECKPOINT_FORMAT!r}); delete it to start afresh"
         )
-    if str(data.get("format", "")) != CHECKPOINT_FORMAT:
+    found = str(data.get("format", ""))
+    if found != CHECKPOINT_FORMAT and found.startswith(CHECKPOINT_FORMAT.rsplit("/", 1)[0] + "/"):
+        raise ValueError(
+            f"the checkpoint {str(path)!r} was written by another version of birl (format "
+            f"{found!r}; this version reads {CHECKPOINT_FORMAT!r}); delete it to start afresh"
+        )
+    if found != CHECKPOINT_FORMAT:
         raise ValueError(
             f"{str(path)!r} is not a PolicyWalk checkpoint (format {data.get('format')!r}; "
             f"expected {CHECKPOINT_FORMAT!r})"

@@ -273,17 +273,35 @@ def demo(
         )
 
 
+def _driving(metavar: str, text: str, **kwargs):
+    """An option of the driving domains' sweeps only."""
+    return typer.Option(None, metavar=metavar, help=f"carfollowing, merge: {text}", **kwargs)
+
+
 @app.command()
 def experiment(
     domain: str = typer.Argument(
-        ..., metavar="DOMAIN", help="the domain; only 'objectworld' for now"
+        ...,
+        metavar="DOMAIN",
+        help="objectworld (Table 6.1), carfollowing (folds over the I-80 pairs) or merge "
+        "(folds over the on-ramp scenarios)",
     ),
-    settings: str = typer.Option("1-5", metavar="LIST", help="settings, e.g. '1-5' or '1,3,5'"),
-    trials: int = typer.Option(100, min=1, metavar="N", help="trials per setting"),
+    settings: str = typer.Option(
+        None, metavar="LIST", help="settings, e.g. '1-5' or '1,3,5' (default: all; driving: 1)"
+    ),
+    trials: int = typer.Option(
+        None,
+        min=1,
+        metavar="N",
+        help="trials per setting (default 100); carfollowing, merge: the folds K (default 5)",
+    ),
     methods: str = typer.Option(
-        "birl-exact,gpirl,maxent",
+        None,
         metavar="LIST",
-        help="comma-separated methods, of: " + _METHODS_HELP,
+        help="comma-separated methods (default birl-exact,gpirl,maxent), of: "
+        + _METHODS_HELP
+        + "; carfollowing, merge: birl-boltzmann, birl-optimal, birl-predictive, idm (the "
+        "default), constant-speed, behaviour-cloning",
     ),
     out: Path = typer.Option(
         Path("runs/table61"), metavar="FOLDER", help="run folder (resumed if it exists)"
@@ -308,30 +326,61 @@ def experiment(
         0, metavar="SEED", help="root seed every trial's seed derives from"
     ),
     progress: bool = typer.Option(True, help="progress bar over trials"),
+    data: Path = _driving("FILE", "a pairs file; merge: an NGSIM file (default: shipped)"),
+    folds: int = _driving("K", "folds (default --trials)", min=2),
+    warmup: int = _driving("N", "warm-up iterations per chain (default 500)", min=0),
+    samples: int = _driving("N", "first round's iterations per chain (default 1000)", min=4),
+    max_samples: int = _driving("N", "cap on the iterations per chain (4 × --samples)", min=4),
 ):
     """Run a sweep of settings × methods × trials; each trial is saved as it finishes.
+
+    In carfollowing and merge a trial is a cross-validation fold: one fit per fold scores
+    every method on the fold's held-out pairs (scenarios).
 
     Exit status 0 when every trial finished, 1 when some failed, 2 for a usage error (a run
     folder in use by another sweep included).
     """
     from birl.experiments import experiment_command, parse_methods, parse_settings
-    from birl.experiments.trials import check_domain
+    from birl.experiments.domains import get_domain
 
+    driving = dict(data=data, folds=folds, num_warmup=warmup, num_samples=samples,
+                   max_samples=max_samples)  # fmt: skip
     try:
-        check_domain(domain)
-        parse_settings(settings, domain)
-        parse_methods(methods)
+        spec = get_domain(domain)
+        parse_settings(spec.settings if settings is None else settings, domain)
+        parse_methods(spec.default_methods if methods is None else methods, domain)
+        given = [f"--{k.replace('num_', '').replace('_', '-')}" for k, v in driving.items()
+                 if v is not None]  # fmt: skip
+        if not spec.grouped and given:
+            raise ValueError(f"{', '.join(given)}: only for carfollowing and merge")
     except ValueError as err:
         raise UsageError(str(err)) from err
+    if data is not None:
+        _check_input_file(data, "data file")
+    if methods is None and not spec.grouped:
+        methods = "birl-exact,gpirl,maxent"
     _check_output_folder(out)
     with _flags(
-        root_seed="--root-seed", scheduler_timeout="--scheduler-timeout", workers="--workers"
+        root_seed="--root-seed",
+        scheduler_timeout="--scheduler-timeout",
+        workers="--workers",
+        num_samples="--samples",
+        num_warmup="--warmup",
+        max_samples="--max-samples",
+        folds="--folds",
+        trials="--trials",
     ):
+        domain_config = None
+        if spec.grouped:
+            from birl.experiments.driving_trials import trial_config
+
+            domain_config = trial_config(domain, **driving)
         code = experiment_command(
             domain=domain,
             settings=settings,
             trials=trials,
             methods=methods,
+            domain_config=domain_config,
             out=str(out),
             scheduler=scheduler,
             workers=workers,

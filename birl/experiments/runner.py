@@ -52,6 +52,7 @@ import numpy as np
 import pandas as pd
 
 from birl import require_extra
+from birl.experiments.domains import get_domain
 from birl.experiments.folder import (
     MANIFEST_FORMAT,
     RunFolder,
@@ -59,7 +60,7 @@ from birl.experiments.folder import (
     RunFolderInUse,
     TrialFailure,
 )
-from birl.experiments.methods import METHODS, get_method
+from birl.experiments.methods import get_method
 from birl.experiments.tasks import (  # noqa: F401  (re-exported)
     DEFAULT_SCHEDULER_TIMEOUT,
     WORKER_ENVIRONMENT,
@@ -137,17 +138,15 @@ def parse_settings(settings, domain: str = "objectworld") -> tuple[int, ...]:
     return tuple(dict.fromkeys(out))
 
 
-def parse_methods(methods) -> tuple[str, ...]:
-    """Method names from ``"birl-exact,gpirl"`` or a sequence; unknown names raise ValueError."""
-    if isinstance(methods, str):
-        names = [m.strip() for m in methods.split(",") if m.strip()]
-    else:
-        names = [str(m) for m in methods]
-    if not names:
-        raise ValueError(f"no methods given; available methods: {', '.join(METHODS)}")
-    for name in names:
-        get_method(name)
-    return tuple(dict.fromkeys(names))
+def parse_methods(methods, domain: str = "objectworld") -> tuple[str, ...]:
+    """Method names from ``"birl-exact,gpirl"`` or a sequence; unknown names raise ValueError.
+
+    The names are the domain's (:attr:`DomainSpec.check_methods`): Object-World's learners
+    (:data:`METHODS`), or the driven methods of ``carfollowing`` and ``merge``
+    (``birl-boltzmann``, ``birl-optimal``, ``birl-predictive``, ``idm``, ``constant-speed``,
+    ``behaviour-cloning``).
+    """
+    return get_domain(domain).check_methods(methods)
 
 
 # --------------------------------------------------------------------------- config
@@ -175,6 +174,7 @@ class ExperimentResult:
     """Seconds this call took."""
     recomputed: tuple[str, ...] = ()
     """Bad files found on resume (:meth:`RunFolder.verify`) whose trials ran again."""
+    domain: str = "objectworld"
 
     @property
     def ok(self) -> bool:
@@ -187,6 +187,13 @@ class ExperimentResult:
 
         return ile_table(self.results, metric=metric)
 
+    def summary(self):
+        """A driving run's per-method table over its trials (folds):
+        :func:`~birl.experiments.driving_trials.summarise_run`."""
+        from birl.experiments.driving_trials import summarise_run
+
+        return summarise_run(self.results, self.domain)
+
 
 def _load_average() -> list[float] | None:
     try:
@@ -197,9 +204,9 @@ def _load_average() -> list[float] | None:
 
 def run_experiment(
     domain: str = "objectworld",
-    settings=(1, 2, 3, 4, 5),
-    trials: int = 100,
-    methods=DEFAULT_METHODS,
+    settings=None,
+    trials: int | None = None,
+    methods=None,
     out="runs/table61",
     root_seed: int = 0,
     scheduler: str | None = None,
@@ -207,19 +214,28 @@ def run_experiment(
     progress: bool = True,
     method_configs: dict | None = None,
     scheduler_timeout: float = DEFAULT_SCHEDULER_TIMEOUT,
+    domain_config=None,
 ) -> ExperimentResult:
     """Run (or resume) a sweep of ``settings × trials × methods``; see the module docstring.
 
     Parameters
     ----------
     domain : str
-        ``"objectworld"`` (the thesis Object-World).
-    settings : str, int or sequence of int
-        Table rows, e.g. ``(1, 2, 3, 4, 5)`` or ``"1-5"`` (:func:`parse_settings`).
-    trials : int
-        Trials per setting, numbered ``0..trials-1``.
-    methods : str or sequence of str
-        Method names (:data:`birl.experiments.METHODS`).
+        A name in :data:`birl.experiments.domains.DOMAINS`: ``"objectworld"`` (the thesis
+        Object-World), ``"carfollowing"`` or ``"merge"`` (a trial is a cross-validation fold,
+        :mod:`birl.experiments.driving_trials`).
+    settings : str, int or sequence of int, optional
+        Table rows, e.g. ``(1, 2, 3, 4, 5)`` or ``"1-5"`` (:func:`parse_settings`); default
+        all of the domain's (Object-World 1..5, the driving domains 1).
+    trials : int, optional
+        Trials per setting, numbered ``0..trials-1``; default the domain's (Object-World 100;
+        the driving domains 5: the folds). In a driving domain trial ``k`` is fold ``k`` of a
+        ``K``-fold cross-validation with ``K = domain_config.folds``, or ``K = trials`` when
+        that is ``None``.
+    methods : str or sequence of str, optional
+        Method names of the domain (:func:`parse_methods`); default the domain's
+        (Object-World :data:`DEFAULT_METHODS`; the driving domains the three BIRL drivings
+        and IDM).
     out : str or PathLike
         The run folder (created; an existing one is resumed).
     root_seed : int
@@ -233,8 +249,13 @@ def run_experiment(
     progress : bool
         Show a progress bar over trials (tqdm).
     method_configs : dict, optional
-        Method name → configuration replacing the registered default (recorded in the
-        manifest).
+        Object-World: method name → configuration replacing the registered default (recorded
+        in the manifest).
+    domain_config : optional
+        A driving domain's trial configuration
+        (:class:`~birl.experiments.driving_trials.CarFollowingTrialConfig`,
+        :class:`~birl.experiments.driving_trials.MergeTrialConfig`; default the domain's),
+        recorded in the manifest with its chains' settings resolved.
     scheduler_timeout : float
         Seconds to wait for ``scheduler`` to answer (:func:`check_scheduler`).
 
@@ -259,8 +280,10 @@ def run_experiment(
     load_start = _load_average()
     started = datetime.now(UTC).isoformat(timespec="seconds")
     domain = check_domain(domain)
-    settings = parse_settings(settings, domain)
-    methods = parse_methods(methods)
+    spec = get_domain(domain)
+    settings = parse_settings(spec.settings if settings is None else settings, domain)
+    methods = parse_methods(spec.default_methods if methods is None else methods, domain)
+    trials = spec.default_trials if trials is None else trials
     if isinstance(trials, bool) or not isinstance(trials, int | np.integer) or trials < 1:
         raise ValueError(f"trials must be an integer >= 1; got {trials!r}")
     if isinstance(workers, bool) or not isinstance(workers, int | np.integer) or workers < 0:
@@ -275,23 +298,34 @@ def run_experiment(
             hint="or run the trials in this process with workers=0 (birl experiment --workers 0)",
         )
     scheduler_timeout = _check_timeout(scheduler_timeout)
-    overrides = dict(method_configs or {})
-    unknown = sorted(set(overrides) - set(methods))
-    if unknown:
-        raise ValueError(f"method_configs names methods not in the sweep: {unknown}")
-    configs = {m: overrides.get(m, get_method(m).config) for m in methods}
-    config = {
-        "domain": domain,
-        "settings": list(settings),
-        "trials": int(trials),
-        "methods": list(methods),
-        "root_seed": int(root_seed),
-        "method_configs": {m: _config_dict(c) for m, c in configs.items()},
-        "seed_derivation": SEED_DERIVATION,
-    }
+    if spec.grouped:
+        configs, config = _grouped_config(spec, settings, trials, methods, root_seed,
+                                          method_configs, domain_config)  # fmt: skip
+        from birl.experiments.driving_trials import DrivingRunFolder
+
+        folder = DrivingRunFolder(out, domain)
+    else:
+        if domain_config is not None:
+            raise ValueError(
+                f"domain_config is for the driving domains; {domain!r} takes method_configs"
+            )
+        overrides = dict(method_configs or {})
+        unknown = sorted(set(overrides) - set(methods))
+        if unknown:
+            raise ValueError(f"method_configs names methods not in the sweep: {unknown}")
+        configs = {m: overrides.get(m, get_method(m).config) for m in methods}
+        config = {
+            "domain": domain,
+            "settings": list(settings),
+            "trials": int(trials),
+            "methods": list(methods),
+            "root_seed": int(root_seed),
+            "method_configs": {m: _config_dict(c) for m, c in configs.items()},
+            "seed_derivation": SEED_DERIVATION,
+        }
+        folder = RunFolder(out)
     if scheduler is not None:
         check_scheduler(scheduler, scheduler_timeout)
-    folder = RunFolder(out)
     with folder.lock():
         return _sweep(
             folder,
@@ -303,6 +337,55 @@ def run_experiment(
             progress=progress,
             clock=(start, started, load_start),
         )
+
+
+def _grouped_config(spec, settings, trials, methods, root_seed, method_configs, domain_config):
+    """``(configs, manifest config)`` of a driving sweep: one trial configuration for every
+    method, its folds resolved (``None``: the trials) and its chains' settings filled in."""
+    from birl.experiments.driving_trials import SEED_DERIVATION as DRIVING_SEEDS
+    from birl.experiments.driving_trials import trial_birl_config
+
+    if method_configs:
+        raise ValueError(
+            f"method_configs is for Object-World; a {spec.name!r} sweep takes one "
+            f"domain_config ({spec.config.split(':')[1]})"
+        )
+    cfg = spec.default_config() if domain_config is None else domain_config
+    cls = type(spec.default_config())
+    if not isinstance(cfg, cls):
+        raise TypeError(f"domain_config of {spec.name!r} must be a {cls.__name__}; got {cfg!r}")
+    if cfg.folds is None:
+        cfg = dataclasses.replace(cfg, folds=int(trials))
+    if cfg.birl is None:
+        cfg = dataclasses.replace(cfg, birl=trial_birl_config())
+    if int(trials) > cfg.folds:
+        raise ValueError(
+            f"trials ({trials}) must be at most the folds ({cfg.folds}) of the "
+            f"cross-validation: trial k is fold k"
+        )
+    config = {
+        "domain": spec.name,
+        "settings": list(settings),
+        "trials": int(trials),
+        "methods": list(methods),
+        "root_seed": int(root_seed),
+        "domain_config": _config_dict(cfg),
+        "seed_derivation": DRIVING_SEEDS[spec.name],
+    }
+    return {m: cfg for m in methods}, config
+
+
+def _tasks(domain: str, todo, root_seed: int, configs: dict) -> list[TrialTask]:
+    """One task per trial and method; in a grouped domain one per trial (its methods)."""
+    if not get_domain(domain).grouped:
+        return [TrialTask(domain, s, t, m, root_seed, configs[m]) for s, t, m in todo]
+    groups: dict = {}
+    for s, t, m in todo:
+        groups.setdefault((s, t), []).append(m)
+    return [
+        TrialTask(domain, s, t, tuple(ms), root_seed, configs[ms[0]])
+        for (s, t), ms in groups.items()
+    ]
 
 
 def _sweep(folder: RunFolder, config: dict, configs: dict, *, scheduler, workers: int,
@@ -328,7 +411,7 @@ def _sweep(folder: RunFolder, config: dict, configs: dict, *, scheduler, workers
         recomputed.append(item.path)
     wanted = [(s, t, m) for s in settings for t in range(int(trials)) for m in methods]
     todo = [k for k in wanted if k not in done]
-    tasks = [TrialTask(domain, s, t, m, int(root_seed), configs[m]) for s, t, m in todo]
+    tasks = _tasks(domain, todo, int(root_seed), configs)
 
     from tqdm.auto import tqdm
 
@@ -337,16 +420,23 @@ def _sweep(folder: RunFolder, config: dict, configs: dict, *, scheduler, workers
                desc="trials", disable=not progress, dynamic_ncols=True)  # fmt: skip
     try:
         for task, payload in _run_tasks(tasks, scheduler, workers, timeout):
-            key = (task.setting, task.trial, task.method)
+            names = task.method if isinstance(task.method, tuple) else (task.method,)
             if payload["status"] == "ok":
-                try:
-                    folder.write_outcome(payload["outcome"], cpu_time=payload.get("cpu_time"))
-                except Exception as err:  # e.g. a posterior that cannot be written
-                    tb = traceback.format_exc()
-                    failures.append(folder.write_failure(*key, f"{type(err).__name__}: {err}", tb))
+                outcomes = payload["outcomes"] if "outcomes" in payload else [payload["outcome"]]
+                for outcome in outcomes:
+                    key = (task.setting, task.trial, outcome.method)
+                    try:
+                        folder.write_outcome(outcome, cpu_time=payload.get("cpu_time"))
+                    except Exception as err:  # e.g. a posterior that cannot be written
+                        tb = traceback.format_exc()
+                        error = f"{type(err).__name__}: {err}"
+                        failures.append(folder.write_failure(*key, error, tb))
             else:
-                failures.append(folder.write_failure(*key, payload["error"], payload["traceback"]))
-            bar.update(1)
+                for name in names:
+                    key = (task.setting, task.trial, name)
+                    error, tb = payload["error"], payload["traceback"]
+                    failures.append(folder.write_failure(*key, error, tb))
+            bar.update(len(names))
             if failures:
                 bar.set_postfix(failed=len(failures))
     finally:
@@ -359,6 +449,7 @@ def _sweep(folder: RunFolder, config: dict, configs: dict, *, scheduler, workers
             failures.append(folder.write_failure(*key, "RuntimeError: trial did not run", ""))
     results = folder.results()
     results = results[results["method"].isin(methods)].reset_index(drop=True)
+    results = results.drop(columns=["held_out", "test_ids"], errors="ignore")  # lists
     if not results.empty:
         atomic_write(folder.root / "results.parquet", lambda tmp: results.to_parquet(tmp))
         atomic_write(folder.root / "results.csv", lambda tmp: results.to_csv(tmp, index=False))
@@ -368,7 +459,7 @@ def _sweep(folder: RunFolder, config: dict, configs: dict, *, scheduler, workers
         folder.root / "sessions" / f"{stamp}.json",
         {
             "wall_time": wall,
-            "trials_run": len(tasks),
+            "trials_run": len(todo),
             "trials_skipped": len(wanted) - len(todo),
             "failures": len(failures),
             "recomputed": recomputed,
@@ -385,37 +476,42 @@ def _sweep(folder: RunFolder, config: dict, configs: dict, *, scheduler, workers
         run_dir=folder.root,
         results=results,
         failures=tuple(failures),
-        num_run=len(tasks),
+        num_run=len(todo),
         num_skipped=len(wanted) - len(todo),
         wall_time=wall,
         recomputed=tuple(recomputed),
+        domain=domain,
     )
 
 
 def experiment_command(
     domain: str = "objectworld",
-    settings: str = "1-5",
-    trials: int = 100,
-    methods: str = ",".join(DEFAULT_METHODS),
+    settings: str | None = None,
+    trials: int | None = None,
+    methods: str | None = None,
     out: str = "runs/table61",
     scheduler: str | None = None,
     workers: int = 2,
     root_seed: int = 0,
     progress: bool = True,
     scheduler_timeout: float = DEFAULT_SCHEDULER_TIMEOUT,
+    domain_config=None,
 ) -> int:
     """``birl experiment DOMAIN --settings 1-5 --trials 100 --methods a,b --out DIR ...``.
 
-    Runs :func:`run_experiment` with the parsed values, prints a summary (trials, failures,
-    the ILE table) and returns the exit status: 0 when every trial finished, 1 otherwise
-    (the count of failed trials and the first error are printed to stderr). Bad arguments
-    raise ``ValueError`` naming what is allowed.
+    Runs :func:`run_experiment` with the parsed values (``None``: the domain's defaults),
+    prints a summary (trials, failures, the ILE table; a driving domain's per-method table)
+    and returns the exit status: 0 when every trial finished, 1 otherwise (the count of
+    failed trials and the first error are printed to stderr). Bad arguments raise
+    ``ValueError`` naming what is allowed.
     """
+    spec = get_domain(domain)
     result = run_experiment(
         domain=domain,
-        settings=parse_settings(settings, domain),
+        settings=parse_settings(spec.settings if settings is None else settings, domain),
         trials=trials,
-        methods=parse_methods(methods),
+        methods=parse_methods(spec.default_methods if methods is None else methods, domain),
+        domain_config=domain_config,
         out=out,
         root_seed=root_seed,
         scheduler=scheduler,
@@ -432,7 +528,8 @@ def experiment_command(
     if not result.results.empty:
         from birl.reports import to_markdown
 
-        print(to_markdown(result.table("ile_p1")))
+        table = result.summary() if spec.grouped else result.table("ile_p1")
+        print(to_markdown(table, index=not spec.grouped))
     if result.failures:
         shown = 20
         print(f"{len(result.failures)} trial(s) failed:")

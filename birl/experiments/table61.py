@@ -375,7 +375,22 @@ def build_report(
     -------
     pathlib.Path
         The report's ``index.html``.
+
+    A run folder of a driving domain (``birl experiment carfollowing|merge``) gets its own
+    page instead: a per-method summary over its trials (folds) with the chains' convergence
+    share (:func:`birl.experiments.driving_trials.build_driving_report`); the Object-World
+    options (``extra_runs``, ``reference_trials``, ...) do not apply to it.
     """
+    domain = RunFolder(run_dir).manifest()["config"].get("domain", "objectworld")
+    if domain != "objectworld":
+        if extra_runs or reference_trials is not None:
+            raise ValueError(
+                f"{str(run_dir)!r} is a {domain!r} run: its report has no --with or "
+                "--reference (they join Object-World tables)"
+            )
+        from birl.experiments.driving_trials import build_driving_report
+
+        return build_driving_report(run_dir, out_dir)
     from birl.reports import (
         Paragraph,
         TableBlock,

@@ -16,6 +16,7 @@ import uuid
 from collections.abc import Sequence
 from typing import NamedTuple
 
+from birl.experiments.domains import get_domain
 from birl.experiments.trials import run_trial
 
 __all__ = [
@@ -56,9 +57,16 @@ class TrialTask(NamedTuple):
     domain: str
     setting: int
     trial: int
-    method: str
+    method: str | tuple[str, ...]
+    """One method; in a grouped domain (a driving fold) the tuple of the trial's methods,
+    all scored by one fit."""
     root_seed: int
     config: object
+
+    @property
+    def label(self) -> str:
+        """The method, or the methods joined by ``+``."""
+        return self.method if isinstance(self.method, str) else "+".join(self.method)
 
 
 def execute_trial(task: TrialTask) -> dict:
@@ -66,23 +74,32 @@ def execute_trial(task: TrialTask) -> dict:
 
     ``cpu_time`` is the worker's CPU seconds for the whole trial (world, fit, metrics): on a
     shared machine it is what the trial would take alone, where the wall time is not.
+    A grouped task (a driving fold) returns ``outcomes``, one per method, sharing the fold's
+    ``cpu_time``.
     """
     start = time.process_time()
     try:
-        outcome = run_trial(
-            task.setting,
-            task.trial,
-            task.method,
-            task.root_seed,
-            domain=task.domain,
-            config=task.config,
-        )
+        if isinstance(task.method, tuple):  # a grouped domain: every method of the trial
+            outcomes = get_domain(task.domain).run(
+                task.setting, task.trial, task.method, task.root_seed, task.config
+            )
+        else:
+            outcome = run_trial(
+                task.setting,
+                task.trial,
+                task.method,
+                task.root_seed,
+                domain=task.domain,
+                config=task.config,
+            )
     except Exception as err:
         return {
             "status": "failed",
             "error": f"{type(err).__name__}: {err}",
             "traceback": traceback.format_exc(),
         }
+    if isinstance(task.method, tuple):
+        return {"status": "ok", "outcomes": list(outcomes), "cpu_time": time.process_time() - start}
     return {"status": "ok", "outcome": outcome, "cpu_time": time.process_time() - start}
 
 
@@ -250,7 +267,7 @@ def _run_tasks(
     with _dask_client(scheduler, workers, timeout) as client:
         futures = {}
         for task in tasks:
-            key = f"birl-trial-{task.method}-s{task.setting}-t{task.trial}-{token}"
+            key = f"birl-trial-{task.label}-s{task.setting}-t{task.trial}-{token}"
             futures[client.submit(execute_trial, task, key=key, pure=False)] = task
         try:
             for fut in as_completed(futures):

@@ -33,6 +33,7 @@ import numpy as np
 
 from birl._validate import check_int
 from birl.domains import objectworld
+from birl.experiments.domains import DOMAINS, check_domain, domain_settings, get_domain
 from birl.experiments.methods import TrialResult, get_method
 from birl.inference.checkpoint import problem_fingerprint
 from birl.models import Demonstrations, Problem
@@ -46,27 +47,12 @@ __all__ = [
     "check_domain",
     "domain_settings",
     "metrics_problem",
+    "objectworld_trials",
     "run_trial",
     "trial_seeds",
 ]
 
-DOMAINS = ("objectworld",)
-"""Domains an experiment runs on: ``"objectworld"`` is the thesis Object-World."""
-
 _METRIC_PROBLEMS: dict[str, Problem] = {}
-
-
-def check_domain(domain: str) -> str:
-    """``domain`` if it is one of :data:`DOMAINS`, else ``ValueError``."""
-    if domain not in DOMAINS:
-        raise ValueError(f"unknown domain {domain!r}; expected one of {DOMAINS}")
-    return domain
-
-
-def domain_settings(domain: str) -> tuple[int, ...]:
-    """The settings of a domain's table (Object-World: 1..5)."""
-    check_domain(domain)
-    return tuple(sorted(objectworld.SETTINGS))
 
 
 class TrialSeeds(NamedTuple):
@@ -113,8 +99,17 @@ def trial_seeds(root_seed: int, setting: int, trial: int, method: str) -> TrialS
 
 
 def build_trial(domain: str, setting: int, trial: int, root_seed: int):
-    """The world and the expert's demonstrations of a trial: ``(world, demos, world_seed)``."""
+    """The world and the expert's demonstrations of a trial: ``(world, demos, world_seed)``.
+
+    Object-World only: a driving domain's trial is a cross-validation fold
+    (:mod:`birl.experiments.driving_trials`), which has no world to build.
+    """
     check_domain(domain)
+    if domain != "objectworld":
+        raise ValueError(
+            f"build_trial builds Object-World trials; a {domain!r} trial is a cross-validation "
+            f"fold: run it with run_trial(setting, trial, method, domain={domain!r})"
+        )
     if setting not in objectworld.SETTINGS:
         raise ValueError(
             f"setting must be one of {sorted(objectworld.SETTINGS)} for {domain!r}; got {setting!r}"
@@ -184,6 +179,12 @@ def run_trial(
 ) -> TrialOutcome:
     """Run one trial alone: build its world and demonstrations, fit ``method``, score it.
 
+    In a driving domain (``domain="carfollowing"`` or ``"merge"``) the trial is fold ``trial``
+    of the cross-validation: the fold's fit is run and ``method``'s outcome returned (a
+    :class:`~birl.experiments.driving_trials.DrivingOutcome`; ``config`` is the domain's
+    trial configuration). To score several methods of one fold with one fit, use
+    ``DOMAINS[domain].run(setting, trial, methods, root_seed, config)``.
+
     Parameters
     ----------
     setting : int
@@ -210,6 +211,9 @@ def run_trial(
     >>> sorted(out.metrics)
     ['evd', 'ile_inf', 'ile_p1', 'ile_p2']
     """
+    if get_domain(domain).grouped:
+        (outcome,) = get_domain(domain).run(setting, trial, (method,), root_seed, config)
+        return outcome
     spec = get_method(method)
     world, demos, world_seed = build_trial(domain, setting, trial, root_seed)
     seeds = trial_seeds(root_seed, setting, trial, method)
@@ -226,4 +230,12 @@ def run_trial(
         result=result,
         true_reward=np.asarray(world.true_reward),
         demos=demos,
+    )
+
+
+def objectworld_trials(setting, trial, methods, root_seed=0, config=None) -> tuple:
+    """:func:`run_trial` of each of ``methods`` (the Object-World entry of :data:`DOMAINS`)."""
+    return tuple(
+        run_trial(setting, trial, m, root_seed, domain="objectworld", config=config)
+        for m in methods
     )

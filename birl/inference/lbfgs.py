@@ -7,7 +7,8 @@ problem's arrays are arguments), so every restart and every fit of a sweep reuse
 in float64 by default (``x64=True``: inside ``jax.enable_x64(True)``, the problem's tensor cast
 to float64), as the reference MATLAB code does; results are NumPy arrays.
 
-GPIRL follows the reference ``gpirlrun.m``: ``restarts`` runs from random ``u`` (uniform on
+GPIRL's fit (:func:`birl.inference.gpirl_fit.fit_gpirl`) lives in its own module, built on
+this one's helpers; it follows the reference ``gpirlrun.m``: ``restarts`` runs from random ``u`` (uniform on
 ``[0, 1]`` at the inducing states, the first one centred on its mean over all states, as in
 the reference) with the initial hyperparameters, to a loose tolerance; one more run from the
 best ``u`` with the hyperparameters reset to their initial values; a final run from the best
@@ -398,16 +399,3 @@ def fit_maxent(
         converged=best.converged,
         wall_time=time.perf_counter() - start,
     )
-
-
-_GPIRL_NAMES = ("GPIRLConfig", "GPIRLResult", "fit_gpirl")
-
-
-def __getattr__(name):
-    # GPIRL's fit lives in birl.inference.gpirl_fit, which imports this module's helpers;
-    # its names are re-exported here lazily
-    if name in _GPIRL_NAMES:
-        from birl.inference import gpirl_fit
-
-        return getattr(gpirl_fit, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -354,5 +354,8 @@ class PolicyWalk(MCMCKernel):
 
 
 # ``MCMC(PolicyWalk(...), progress_bar=False)`` runs its chains by the compiled programs of
-# :mod:`birl.inference.policywalk_loop` (imported for that effect).
-from birl.inference import policywalk_loop as _policywalk_loop  # noqa: E402, F401
+# :mod:`birl.inference.policywalk_loop` (importing it installs the route; this registers the
+# kernel with it).
+from birl.inference import policywalk_loop as _policywalk_loop  # noqa: E402
+
+_policywalk_loop.register_kernel(PolicyWalk)

@@ -235,7 +235,7 @@ def _without_gaussian_site(kernel, kwargs, static, gaussian):
 def _gaussian_site(kernel, problem: Problem, demos, model_kwargs: dict):
     """``(site distribution, GaussianPrior)`` of a full-Gaussian reward site (its constants
     read with NumPy), or ``None`` for any other prior."""
-    from birl.inference.policywalk import _gaussian_from_site
+    from birl.inference.policywalk_core import _gaussian_from_site
 
     n, k = problem.num_states, problem.num_actions
     dtype = problem.transition.dtype
@@ -438,10 +438,24 @@ def _mcmc_plan(body_fun, init_val, transform, progbar, return_last_val):
     return kernel, init_val[0], args, kwargs, tuple(fields), tuple(remove_sites)
 
 
-def _kernel_postprocess(kernel):
-    from birl.inference.policywalk import PolicyWalk
+#: Kernel classes whose chains :func:`collect` runs (:class:`birl.inference.PolicyWalk`
+#: registers itself with :func:`register_kernel`, so this module does not import it).
+_LOOP_KERNELS: list[type] = []
 
-    return PolicyWalk.postprocess_fn if isinstance(kernel, PolicyWalk) else None
+
+def register_kernel(cls: type) -> type:
+    """Route ``MCMC(cls(...), progress_bar=False)`` chains of ``cls`` (and its subclasses)
+    through :func:`collect`."""
+    if cls not in _LOOP_KERNELS:
+        _LOOP_KERNELS.append(cls)
+    return cls
+
+
+def _kernel_postprocess(kernel):
+    for cls in _LOOP_KERNELS:
+        if isinstance(kernel, cls):
+            return cls.postprocess_fn
+    return None
 
 
 def _fori_collect(

@@ -94,6 +94,8 @@ def test_bad_domain_setting_and_method_give_clear_errors():
         build_trial("merge", 1, 0, 0)
     with pytest.raises(ValueError, match=r"trials \(4\) must be at most the folds \(3\)"):
         run_experiment("carfollowing", trials=4, domain_config=CF_CONFIG, out="unused")
+    with pytest.raises(ValueError, match="folds must be an integer >= 2"):
+        run_experiment("carfollowing", trials=1, out="unused")  # K = trials = 1
     with pytest.raises(ValueError, match="method_configs is for Object-World"):
         run_experiment("merge", trials=2, method_configs={"idm": 1}, out="unused")
     with pytest.raises(TypeError, match="domain_config of 'merge' must be a MergeTrialConfig"):
@@ -146,6 +148,9 @@ def test_cli_usage_errors_of_the_driving_options(tmp_path, capsys):
     code, _, err = run(["experiment", "carfollowing", "--trials", "4", "--folds", "3",
                         "--out", str(tmp_path / "e")], capsys)  # fmt: skip
     assert code == 2 and "--trials (4) must be at most the --folds (3)" in err
+    code, _, err = run(["experiment", "merge", "--trials", "1", "--out", str(tmp_path / "f")],
+                       capsys)  # fmt: skip
+    assert code == 2 and "--folds must be an integer >= 2" in err
 
 
 def test_cli_driving_sweep_with_failing_folds_exits_1(tmp_path, capsys):

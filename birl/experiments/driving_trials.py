@@ -466,7 +466,7 @@ def build_driving_report(run_dir, out_dir=None):
     (:func:`birl.reports.write_html_report`). Returns the path of ``index.html``."""
     from pathlib import Path
 
-    from birl.reports import write_html_report
+    from birl.reports import TableBlock, write_html_report
 
     root = Path(run_dir)
     manifest = RunFolder(root).manifest()
@@ -502,11 +502,14 @@ def build_driving_report(run_dir, out_dir=None):
         f"{config['domain_config'].get('folds')}), root seed {config['root_seed']}; "
         f"{len(results)} method × trial records, {len(failures)} failed."
     )
+    caption = ("Per method: mean and median over the trials (folds) of each fold's mean and "
+               "median over its held-out units; collisions summed; the share of folds whose "
+               "BIRL chains converged.")  # fmt: skip
     sections = [
-        ("Summary per method", [summary, "Mean and median over the trials (folds) of each "
-                                "fold's mean and median over its held-out units."]),
-        ("Per trial", [per_trial]),
+        ("Summary per method", [TableBlock(summary, caption=caption, name="summary")]),
+        ("Per trial", [TableBlock(per_trial, caption="One row per fold × method.",
+                                  name="trials")]),
     ]  # fmt: skip
-    summary.to_csv(out / "summary.csv", index=False)
+    links = [("summary per method", "summary.csv"), ("one row per trial", "trials.csv")]
     return Path(write_html_report(out, title=f"birl experiment {domain}", sections=sections,
-                                  intro=intro, convergence=conv))  # fmt: skip
+                                  intro=intro, convergence=conv, links=links))  # fmt: skip

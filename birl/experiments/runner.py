@@ -6,6 +6,13 @@ each (BLAS, OpenMP and XLA limited to one thread per process: these problems are
 oversubscribed threads made them several times slower); ``scheduler=ADDRESS`` sends them to an
 existing cluster instead, and ``workers=0`` runs them one by one in this process.
 
+**Domains** (:data:`birl.experiments.domains.DOMAINS`): ``objectworld`` runs one task per
+trial and method (the layout below, ILE and EVD). In ``carfollowing`` and ``merge`` a trial is
+a cross-validation fold and one task runs it: one fit scores every method of the sweep, each
+written as its own record (the domain's metrics, the chains' convergence; no posterior file,
+:mod:`birl.experiments.driving_trials`); a fold that raises is recorded as failed for each of
+its methods, and a resumed sweep re-runs a fold that misses any method's record.
+
 **The run folder** (``out``)::
 
     manifest.json                  the sweep's configuration, written first
@@ -358,6 +365,11 @@ def _grouped_config(spec, settings, trials, methods, root_seed, method_configs, 
         cfg = dataclasses.replace(cfg, folds=int(trials))
     if cfg.birl is None:
         cfg = dataclasses.replace(cfg, birl=trial_birl_config())
+    if isinstance(cfg.folds, bool) or not isinstance(cfg.folds, int) or cfg.folds < 2:
+        raise ValueError(
+            f"folds must be an integer >= 2 (a K-fold cross-validation); got {cfg.folds!r} "
+            "(with folds unset, K is the number of trials; set folds to run only some folds)"
+        )
     if int(trials) > cfg.folds:
         raise ValueError(
             f"trials ({trials}) must be at most the folds ({cfg.folds}) of the "

@@ -1,5 +1,9 @@
 """One trial: its seeds, its world and demonstrations, a method's fit and the metrics.
 
+Object-World's trials are built here; :func:`run_trial` runs a trial of any domain of
+:data:`~birl.experiments.domains.DOMAINS` (a driving domain's trial is a cross-validation
+fold, :mod:`birl.experiments.driving_trials`).
+
 **Seeds.** Every number a trial draws comes from the sweep's one ``root_seed`` through
 :class:`numpy.random.SeedSequence` with a ``spawn_key`` naming what it is for:
 

@@ -237,6 +237,19 @@ def test_report_of_a_driving_run_is_a_per_method_summary(cf_run, tmp_path):
         build_report(out, tmp_path / "r2", extra_runs=[out])
 
 
+@pytest.mark.slow
+def test_command_prints_the_per_method_table_on_resume(cf_run, capsys):
+    from birl.experiments import experiment_command
+
+    out, _ = cf_run
+    code = experiment_command("carfollowing", trials=1, out=str(out), workers=0, progress=False,
+                              methods="birl-boltzmann,birl-predictive,idm,constant-speed",
+                              root_seed=2, domain_config=CF_CONFIG)  # fmt: skip
+    printed = capsys.readouterr().out
+    assert code == 0 and "(0 run now, 4 found finished)" in printed
+    assert "| idm | 1 | 2 |" in printed and "converged share" in printed
+
+
 # --------------------------------------------------------------------------- the merge
 @pytest.mark.slow
 def test_merge_trial_is_the_crossvalidation_fold():

@@ -97,3 +97,31 @@ def test_stochastic_policy_value_is_the_mixture_of_rows():
 def test_bad_input_is_named(args, match):
     with pytest.raises(ValueError, match=match):
         policy_values(*args)
+
+
+def test_improvement_loop_is_the_kit_s_one_loop():
+    """host_policy_iteration is the loop with a dense solve; an unconverged loop says so and
+    hands back the policy after its last switches."""
+    from birl.models.host_mdp import host_policy_iteration, improvement_loop
+
+    T = np.zeros((2, 2, 2))
+    T[0, 0, 0] = T[1, 0, 1] = 1.0  # stay
+    T[0, 1, 1] = T[1, 1, 0] = 1.0  # move
+    r, g, rows = np.array([0.0, 1.0]), 0.5, np.arange(2)
+
+    def evaluate(p, _):
+        return np.linalg.solve(np.eye(2) - g * T[rows, p], r)
+
+    def backup(v):
+        return r[:, None] + g * (T @ v)
+
+    out, converged = improvement_loop(
+        evaluate, backup, lambda v, q: 1e-10, np.zeros(2, np.int64), max_iter=50
+    )
+    ref = host_policy_iteration(T, g, r)
+    assert converged and out.policy.tolist() == ref.policy.tolist() == [1, 0]
+    np.testing.assert_array_equal(out.q, ref.q)
+    first, converged = improvement_loop(
+        evaluate, backup, lambda v, q: 1e-10, np.zeros(2, np.int64), max_iter=1
+    )
+    assert not converged and first.policy.tolist() == [1, 0] and first.iterations == 1

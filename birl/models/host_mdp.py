@@ -13,7 +13,10 @@ serves all of them:
   candidate, so it cannot cycle), returning ``Q*``, the policy and ``V*``;
 * :func:`sparse_policy_iteration` — the same improvement loop with policy evaluation by
   sweeps over each row's nonzero successors instead of a dense solve (for transition tensors
-  with few successors per row, the grid worlds').
+  with few successors per row, the grid worlds');
+* :func:`improvement_loop` — that loop itself, with the evaluation, the backup and the
+  switching threshold as arguments (the TRPO solver's lifted start uses it with torch's
+  solve).
 
 Callers: the car-following and merge fits (``optimal_q_numpy``), the Object-World experts
 (``solve_policy``), the report metrics (``policy_value``) and the TRPO solver's critic.
@@ -28,6 +31,7 @@ import numpy as np
 __all__ = [
     "HostPolicyIteration",
     "host_policy_iteration",
+    "improvement_loop",
     "policy_transition",
     "policy_values",
     "sparse_policy_iteration",
@@ -138,15 +142,14 @@ def host_policy_iteration(
     if pol.shape != (n,) or np.any((pol < 0) | (pol >= k)):
         raise ValueError(f"policy must be (S,) = ({n},) candidate indices in [0, {k})")
     rows, eye = np.arange(n), np.eye(n)
-    out = _improve(
+    out, converged = improvement_loop(
         lambda p, _: np.linalg.solve(eye - g * t[rows, p], r),
         lambda v: r[:, None] + g * (t @ v),
-        lambda _: tol,
+        lambda v, q: tol,
         pol,
-        None,
-        int(max_iter),
+        max_iter=int(max_iter),
     )
-    if out is None:
+    if not converged:
         raise RuntimeError(f"policy iteration did not converge in {max_iter} iterations")
     return out
 
@@ -211,29 +214,39 @@ def sparse_policy_iteration(
         if done:
             break
     policy = backup(value).argmax(axis=1).astype(np.int64)
-    out = _improve(
+    out, converged = improvement_loop(
         evaluate,
         backup,
-        lambda v: tol * (1.0 + np.abs(v).max()),
+        lambda v, q: tol * (1.0 + np.abs(v).max()),
         policy,
         value,
-        10 * (num_states + num_actions),
+        max_iter=10 * (num_states + num_actions),
     )
-    if out is None:
+    if not converged:
         raise RuntimeError("policy iteration did not converge; the transition tensor is invalid")
     return out
 
 
-def _improve(evaluate, backup, threshold, policy, value, max_iter: int):
-    """Howard's loop: ``value = evaluate(policy, value)``, ``q = backup(value)``; the states
-    whose advantage exceeds ``threshold(value)`` switch to ``argmax q``. None after
-    ``max_iter`` evaluations without convergence."""
+def improvement_loop(evaluate, backup, threshold, policy, value=None, *, max_iter: int):
+    """Howard's improvement loop, the one every policy iteration of the kit runs.
+
+    ``value = evaluate(policy, value)``, ``q = backup(value)`` (S, K); the states whose
+    advantage ``max_k q − q[s, π(s)]`` exceeds ``threshold(value, q)`` switch to
+    ``argmax_k q`` (ties keep the lower index); the loop ends when no state switches.
+    :func:`host_policy_iteration` evaluates by a dense solve, :func:`sparse_policy_iteration`
+    by sweeps, the TRPO solver's lifted start by torch's solve with a relative threshold.
+
+    Returns ``(HostPolicyIteration, converged)``: after ``max_iter`` evaluations without
+    convergence, the last evaluation's ``q`` and ``value`` with the policy after its
+    switches, and ``converged=False``.
+    """
     rows = np.arange(policy.shape[0])
+    q = None
     for it in range(1, max_iter + 1):
         value = evaluate(policy, value)
         q = backup(value)
-        switch = q.max(1) - q[rows, policy] > threshold(value)
+        switch = q.max(1) - q[rows, policy] > threshold(value, q)
         if not switch.any():
-            return HostPolicyIteration(q, policy, value, it)
+            return HostPolicyIteration(q, policy, value, it), True
         policy = np.where(switch, q.argmax(1), policy)
-    return None
+    return HostPolicyIteration(q, policy, value, max_iter), False

@@ -39,6 +39,7 @@ import numpy as np
 from birl import require_extra
 from birl.inference.solvers.trpo_config import TRPOConfig
 from birl.inference.solvers.trpo_policy import action_scale, mlp_forward
+from birl.models.host_mdp import improvement_loop
 from birl.models.problem import Problem
 
 require_extra("the TRPO solver (solver='trpo', method birl-trpo)", ("torch",), "trpo")
@@ -295,23 +296,25 @@ def trpo_step(theta, x, states, u, advantages, config: TRPOConfig, *, iteration:
 def lifted_optimal_means(problem: Problem, reward) -> np.ndarray:
     """Means ``μ_{π*(s)}`` of the lifted MDP's optimal candidates, shape (S,) (host side).
 
-    Howard's policy iteration in numpy/torch (float64) — the algorithm of
-    :func:`birl.models.policy_iteration`, rerun here because a host callback must not call
-    back into JAX. Not :func:`birl.models.host_mdp.host_policy_iteration`: its absolute
-    tolerance and numpy's solve break ties between equally good candidates differently from
-    this relative tolerance and torch's solve, which would move the lifted start's targets.
+    Howard's policy iteration in float64 (the kit's
+    :func:`birl.models.host_mdp.improvement_loop`) with torch's solve and a switching
+    threshold relative to ``max|Q|`` — a host callback must not call back into JAX, and this
+    tie-breaking is the one the lifted start has always used (the kit's
+    :func:`~birl.models.host_mdp.host_policy_iteration`, absolute tolerance and numpy's solve,
+    breaks ties between equally good candidates differently). Unconverged after
+    ``10·(S + K)`` evaluations, the last policy is used.
     """
     t, r = np.asarray(problem.transition, dtype=float), np.asarray(reward, dtype=float)
     S, K = t.shape[:2]
-    policy = np.zeros(S, np.int64)
-    for _ in range(10 * (S + K)):
-        v = _solve(np.eye(S) - problem.gamma * t[np.arange(S), policy], r)
-        q = r[:, None] + problem.gamma * np.einsum("skt,t->sk", t, v)
-        switch = q.max(1) - q[np.arange(S), policy] > 1e-10 * max(1.0, np.abs(q).max())
-        if not switch.any():
-            break
-        policy = np.where(switch, q.argmax(1), policy)
-    return np.asarray(problem.means, dtype=float)[policy]
+    rows, gamma = np.arange(S), problem.gamma
+    out, _ = improvement_loop(
+        lambda p, _: _solve(np.eye(S) - gamma * t[rows, p], r),
+        lambda v: r[:, None] + gamma * np.einsum("skt,t->sk", t, v),
+        lambda v, q: 1e-10 * max(1.0, np.abs(q).max()),
+        np.zeros(S, np.int64),
+        max_iter=10 * (S + K),
+    )
+    return np.asarray(problem.means, dtype=float)[out.policy]
 
 
 def fit_means(theta, x, problem: Problem, targets, config: TRPOConfig):

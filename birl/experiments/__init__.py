@@ -12,6 +12,9 @@ Run Table 6.1 (2 worker processes) and write its report under ``runs/table61/rep
   :data:`METHODS` (configurations in :mod:`~birl.experiments.method_configs`; the online
   Monte Carlo MDP of ``birl-mc`` in :mod:`~birl.experiments.online_model`; the
   delayed-acceptance TRPO chains of ``birl-trpo`` in :mod:`~birl.experiments.trpo_method`);
+* :mod:`~birl.experiments.domains` — the domains a sweep runs in, :data:`DOMAINS`:
+  ``objectworld`` (a trial is a world and its demonstrations), ``carfollowing`` and
+  ``merge`` (a trial is a cross-validation fold; :mod:`~birl.experiments.driving_trials`);
 * :mod:`~birl.experiments.trials` — one trial: seeds derived from a root seed, world,
   demonstrations, fit and ILE/EVD (:func:`run_trial`);
 * :mod:`~birl.experiments.runner` — the sweep on Dask, written trial by trial and atomically,
@@ -62,6 +65,8 @@ from birl.inference.converge import ConvergedRun, NotConvergedWarning, run_until
 
 __all__ = [
     "BIRLFit",
+    "DOMAINS",
+    "DomainSpec",
     "CarFollowingFit",
     "CarFollowingResult",
     "DrivingBIRLConfig",
@@ -123,6 +128,8 @@ _LAZY = {
     "fit_scenario": "highway",
     "evaluate_scenario": "highway",
     "crossvalidate_highway": "highway",
+    "DOMAINS": "domains",
+    "DomainSpec": "domains",
 }
 
 

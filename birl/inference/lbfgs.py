@@ -9,10 +9,10 @@ to float64), as the reference MATLAB code does; results are NumPy arrays.
 
 GPIRL's fit (:func:`birl.inference.gpirl_fit.fit_gpirl`) lives in its own module, built on
 this one's helpers; it follows the reference ``gpirlrun.m``: ``restarts`` runs from random
-``u`` (uniform on ``[0, 1]`` at the inducing states, the first one centred on its mean over all states, as in
-the reference) with the initial hyperparameters, to a loose tolerance; one more run from the
-best ``u`` with the hyperparameters reset to their initial values; a final run from the best
-point to the tight tolerance.
+``u`` (uniform on ``[0, 1]`` at the inducing states, the first one centred on its mean over
+all states, as in the reference) with the initial hyperparameters, to a loose tolerance; one
+more run from the best ``u`` with the hyperparameters reset to their initial values; a final
+run from the best point to the tight tolerance.
 
 Both fits limit BLAS/LAPACK to one thread while they run (with ``threadpoolctl`` when it is
 installed): their matrices are small (``K_uu`` is m × m, m ≈ 64–100), and a multi-threaded

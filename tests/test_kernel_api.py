@@ -51,6 +51,21 @@ def test_init_and_step_are_pure_and_separate_the_key_and_info():
         np.testing.assert_array_equal(x, y)
     # the state it was given is unchanged (a new state is returned)
     assert int(a.i) == 0
+    # the info names the proposal: which state moved, by how much
+    fixed = build_policywalk(
+        birl_model, (problem, DEMOS), {"alpha": 2.0}, solver=ExactSolver(), step_size=0.25,
+        adapt_step_size=False, redraw_prob=0.0, shift_move=False,
+    )  # fmt: skip
+    st = fixed.init(jax.random.key(3))
+    for k in range(20):
+        new, info = jax.jit(fixed.step)(jax.random.key(k), st)
+        j, rho = int(info.proposal_state), float(info.proposal_move)
+        assert 0 <= j < 3 and rho in (-0.25, 0.0, 0.25)
+        moved = np.asarray(new.z["reward"]) - np.asarray(st.z["reward"])
+        expected = np.zeros(3)
+        expected[j] = rho if bool(info.is_accepted) else 0.0
+        np.testing.assert_allclose(moved, expected, atol=1e-6)
+        st = new
 
 
 def test_the_numpyro_wrapper_is_a_loop_of_step_fn():

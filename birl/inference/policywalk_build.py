@@ -61,7 +61,7 @@ class PolicyWalkAlgorithm(NamedTuple):
 def empty_info(dtype) -> PolicyWalkInfo:
     """The info of a chain that has not stepped yet (zeros)."""
     z, zero = jnp.zeros((), jnp.int32), jnp.zeros((), dtype)
-    return PolicyWalkInfo(zero, jnp.array(False), jnp.array(False), z, zero)
+    return PolicyWalkInfo(zero, jnp.array(False), jnp.array(False), z, zero, z, zero)
 
 
 def _problem(model_args, model_kwargs) -> Problem:

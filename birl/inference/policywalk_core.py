@@ -145,6 +145,10 @@ class PolicyWalkInfo(NamedTuple):
     """() int32 — policy switches made by this iteration's re-solve."""
     alpha_accept_prob: jax.Array
     """() — acceptance probability of the ``log α`` move (0 when ``α`` is fixed)."""
+    proposal_state: jax.Array
+    """() int32 — the state ``j`` whose reward the coordinate proposal moved."""
+    proposal_move: jax.Array
+    """() — the proposed change ``ρ`` of ``R_j`` (0 for a move out of the box)."""
 
 
 class PolicyWalkState(NamedTuple):
@@ -479,6 +483,8 @@ def policywalk_kernel(
         solver_called=called,
         num_switches=jnp.asarray(sinfo.num_switches, jnp.int32),
         alpha_accept_prob=alpha_accept_prob,
+        proposal_state=jnp.asarray(j, jnp.int32),
+        proposal_move=jnp.asarray(delta, dtype),
     )
     return new, info
 

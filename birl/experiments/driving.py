@@ -24,11 +24,13 @@ import sys
 import time
 import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from birl._validate import check_int
 from birl.domains.carfollowing import optimal_q_numpy
+from birl.experiments.method_configs import BIRLConfig
 from birl.models import Demonstrations, Problem
 
 __all__ = [
@@ -49,12 +51,15 @@ BIRL_METHODS = {
 
 
 @dataclass(frozen=True, kw_only=True)
-class DrivingBIRLConfig:
-    """PolicyWalk settings of a driving fit (ExactSolver; uniform or GP prior).
+class DrivingBIRLConfig(BIRLConfig):
+    """The package's :class:`~birl.experiments.BIRLConfig` with a driving fit's defaults.
 
-    The sweep's learner has its own :class:`birl.experiments.methods.BIRLConfig`; this one
-    adds the convergence protocol's round sizes and the number of draws the posterior
-    predictive policy averages over.
+    One configuration class for BIRL: a driving fit (ExactSolver; uniform or GP prior) always
+    runs until converged (:func:`birl.inference.run_until_converged`, rounds doubling from
+    ``num_samples`` to ``max_samples``) with the adapted step, the redraw and the shift moves
+    by default; it adds the exact solver's switch budget, the number of draws the posterior
+    predictive policy averages over and the progress bar. ``solver``, ``transition`` and
+    ``converge`` must keep their values (``"exact"``, ``"exact"``, ``True``).
     """
 
     num_warmup: int = 1000
@@ -65,18 +70,19 @@ class DrivingBIRLConfig:
     """Cap on the iterations per chain after warm-up (rounds double until it)."""
     num_chains: int = 4
     thinning: int = 10
-    rhat_max: float = 1.05
-    ess_min: float = 400.0
     alpha: float = 10.0
     """The expert's rationality α."""
     step_size: float = 0.05
     """Initial lattice step δ."""
-    r_max: float = 1.0
     prior: str = "uniform"
     """``"uniform"`` on ``[−r_max, r_max]^S``, or ``"gp"``: a Gaussian-process prior over the
     problem's state features with the heuristic hyperparameters
     (:func:`birl.models.gp_prior.fit_gp_hyperparameters`: median length scales,
     ``σ_f = r_max / 2``, per-state variance at least δ²), which ties neighbouring bins."""
+    adapt_step_size: Any = True
+    redraw_prob: float = 0.5
+    shift_move: bool = True
+    converge: bool = True
     max_switches: int = 128
     """:class:`~birl.inference.ExactSolver`'s greedy switches per re-solve before it falls back
     to policy iteration."""
@@ -86,6 +92,13 @@ class DrivingBIRLConfig:
     """A progress bar on stderr while the chains run."""
 
     def __post_init__(self):
+        for name, must in (("solver", "exact"), ("transition", "exact"), ("converge", True)):
+            if getattr(self, name) != must:
+                raise ValueError(
+                    f"a driving fit runs the exact solver on its own transition model until "
+                    f"converged: DrivingBIRLConfig.{name} must be {must!r}; got "
+                    f"{getattr(self, name)!r}"
+                )
         for name in ("num_samples", "max_samples", "thinning"):
             check_int(name, getattr(self, name))
         check_int("num_chains", self.num_chains, 2)  # R-hat needs two chains
@@ -101,6 +114,7 @@ class DrivingBIRLConfig:
         if self.prior not in ("uniform", "gp"):
             raise ValueError(f"prior must be 'uniform' or 'gp'; got {self.prior!r}")
         check_int("predictive_draws", self.predictive_draws, 0)
+        super().__post_init__()
 
 
 def thinning_for(num_samples: int, most: int = 10) -> int:
@@ -270,6 +284,9 @@ def fit_birl(
             rhat_max=config.rhat_max,
             ess_min=config.ess_min,
             step_size=config.step_size,
+            adapt_step_size=config.adapt_step_size,
+            redraw_prob=config.redraw_prob,
+            shift_move=config.shift_move,
             solver=ExactSolver(max_switches=config.max_switches),
             warn=False,
             callback=bar,

@@ -80,7 +80,10 @@ class TrialResult:
 # --------------------------------------------------------------------------- configs
 @dataclass(frozen=True, kw_only=True)
 class BIRLConfig:
-    """PolicyWalk settings of the BIRL methods (defaults: the thesis worlds, see the module)."""
+    """PolicyWalk settings of the BIRL methods (defaults: the thesis worlds, see the module).
+
+    The package's one BIRL configuration: the driving fits use it with their own defaults
+    (:class:`birl.experiments.DrivingBIRLConfig`, a subclass)."""
 
     prior: str = "uniform"
     """Reward prior of :func:`birl.models.birl_model`."""

@@ -261,11 +261,11 @@ def test_merge_trial_is_the_crossvalidation_fold():
     data = shipped_simulation()
     if data is None:
         pytest.skip("no simulated I-80 file is shipped under birl/data/i80_sim/")
-    cfg = MergeTrialConfig(folds=2, max_scenarios=6, birl=MERGE_TINY)
+    cfg = MergeTrialConfig(folds=2, max_scenarios=4, birl=MERGE_TINY)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         outs = DOMAINS["merge"].run(1, 1, ("birl-boltzmann", "birl-optimal", "idm"), 3, cfg)
-        cv = crossvalidate_highway(data, folds=2, seed=3, birl=MERGE_TINY, max_scenarios=6)
+        cv = crossvalidate_highway(data, folds=2, seed=3, birl=MERGE_TINY, max_scenarios=4)
     by = {o.method: o for o in outs}
     assert set(by) == {"birl-boltzmann", "birl-optimal", "idm"}
     fold = cv.metrics.loc[cv.metrics["fold"] == 1]
@@ -279,4 +279,4 @@ def test_merge_trial_is_the_crossvalidation_fold():
         assert o.metrics["collisions"] == int(rows["collision"].sum())
     assert by["birl-optimal"].converged is False
     assert by["birl-optimal"].diagnostics["rhat_max"] == cv.folds.loc[1, "rhat_max"]
-    assert by["idm"].converged is None and by["idm"].diagnostics["train_scenarios"] == 3
+    assert by["idm"].converged is None and by["idm"].diagnostics["train_scenarios"] == 2

@@ -66,6 +66,23 @@ class ConvergedRun(NamedTuple):
         return self.stopped_by == "converged"
 
 
+def _round_sizes(num_warmup, num_samples, max_samples, num_chains, thinning):
+    """The run lengths checked: counts, ``thinning`` dividing ``num_samples``, a cap at least
+    the first round."""
+    num_warmup = _count("num_warmup", num_warmup, 0)
+    num_samples = _count("num_samples", num_samples, 1)
+    max_samples = _count("max_samples", max_samples, 1)
+    num_chains = _count("num_chains", num_chains, 2)
+    thinning = _count("thinning", thinning, 1)
+    if num_samples % thinning:
+        raise ValueError(f"num_samples ({num_samples}) must be a multiple of thinning ({thinning})")
+    if max_samples < num_samples:
+        raise ValueError(
+            f"max_samples ({max_samples}) must be at least num_samples ({num_samples})"
+        )
+    return num_warmup, num_samples, max_samples, num_chains, thinning
+
+
 def _draws_for_check(reward: np.ndarray, alpha: np.ndarray | None) -> np.ndarray:
     if alpha is None:
         return reward
@@ -138,17 +155,9 @@ def run_until_converged(
     """
     start = time.perf_counter()
     _check_run_inputs(problem, demos)
-    num_warmup = _count("num_warmup", num_warmup, 0)
-    num_samples = _count("num_samples", num_samples, 1)
-    max_samples = _count("max_samples", max_samples, 1)
-    num_chains = _count("num_chains", num_chains, 2)
-    thinning = _count("thinning", thinning, 1)
-    if num_samples % thinning:
-        raise ValueError(f"num_samples ({num_samples}) must be a multiple of thinning ({thinning})")
-    if max_samples < num_samples:
-        raise ValueError(
-            f"max_samples ({max_samples}) must be at least num_samples ({num_samples})"
-        )
+    num_warmup, num_samples, max_samples, num_chains, thinning = _round_sizes(
+        num_warmup, num_samples, max_samples, num_chains, thinning
+    )
     if not (np.isfinite(rhat_max) and rhat_max >= 1.0):
         raise ValueError(f"rhat_max must be a number >= 1; got {rhat_max!r}")
     if not (np.isfinite(ess_min) and ess_min > 0):
@@ -288,17 +297,9 @@ def run_mcmc_until_converged(
 
     start = time.perf_counter()
     _check_run_inputs(problem, demos)
-    num_warmup = _count("num_warmup", num_warmup, 0)
-    num_samples = _count("num_samples", num_samples, 1)
-    max_samples = _count("max_samples", max_samples, 1)
-    num_chains = _count("num_chains", num_chains, 2)
-    thinning = _count("thinning", thinning, 1)
-    if num_samples % thinning:
-        raise ValueError(f"num_samples ({num_samples}) must be a multiple of thinning ({thinning})")
-    if max_samples < num_samples:
-        raise ValueError(
-            f"max_samples ({max_samples}) must be at least num_samples ({num_samples})"
-        )
+    num_warmup, num_samples, max_samples, num_chains, thinning = _round_sizes(
+        num_warmup, num_samples, max_samples, num_chains, thinning
+    )
     fields = tuple(dict.fromkeys(("accept_prob", *extra_fields)))
     mcmc = MCMC(
         kernel,

@@ -57,8 +57,7 @@ __all__ = [
 ]
 
 
-from birl.inference.policywalk_core import (  # noqa: F401  (re-exported)
-    ALPHA_TARGET_ACCEPT,
+from birl.inference.policywalk_core import (  # noqa: F401  (re-exported: __all__)
     PRIOR_REFRESH,
     DualAveragingState,
     GaussianPrior,
@@ -66,15 +65,7 @@ from birl.inference.policywalk_core import (  # noqa: F401  (re-exported)
     KernelState,
     PolicyWalkInfo,
     PolicyWalkState,
-    _bounds_from_site,
-    _box_span,
-    _check_divides,
-    _finish_warmup,
-    _gaussian_from_site,
     _is_typed_key,
-    _maybe_refresh,
-    _refresh_gaussian,
-    _select,
     dual_averaging,
     gaussian_prior_delta,
     policywalk_kernel,

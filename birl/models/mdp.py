@@ -80,7 +80,10 @@ def policy_inverse_by_rows(problem: Problem, policy):
 
     def body(s, m):
         d_m = -g * problem.row_difference_dot(s, policy[s], None, m)
-        m_s = m[:, s]
+        # Column s by a product with e_s, not a slice: a slice would be fused into the
+        # update, which then cannot overwrite ``m`` in place (XLA would write a new (S, S)
+        # array and copy it back, every iteration).
+        m_s = m @ (jnp.arange(n) == s).astype(m.dtype)
         return m - jnp.outer(m_s / (1.0 + d_m[s]), d_m)
 
     return lax.fori_loop(0, n, body, jnp.eye(n, dtype=problem.transition.dtype))

@@ -94,21 +94,24 @@ class ExactSolver:
     tol : float, optional
         An advantage above ``tol`` makes the cached policy stale. Default: 1e-5 in float32,
         1e-10 in float64.
-    max_switches : int
+    max_switches : int, optional
         Greedy switches per re-solve carried as a low-rank correction; past it the re-solve
-        finishes by policy iteration and the inverse is recomputed on commit.
+        finishes by policy iteration and the inverse is recomputed on commit (O(S³)). Each
+        switch costs O(S·max_switches), so the default grows with the number of states:
+        ``max(32, 16·⌈S/128⌉)`` (32 up to 256 states, 80 at 625), the fastest of the caps
+        measured by ``benchmarks/policywalk.py`` at 100, 256 and 625 states.
     refresh_every : int
         Incremental updates between recomputations of ``(I − γT_π)⁻¹`` from scratch.
     """
 
     tol: float | None = None
-    max_switches: int = 32
+    max_switches: int | None = None
     refresh_every: int = 2000
 
     def __post_init__(self):
         if self.tol is not None and not self.tol >= 0:
             raise ValueError(f"tol must be >= 0; got {self.tol}")
-        if int(self.max_switches) < 1:
+        if self.max_switches is not None and int(self.max_switches) < 1:
             raise ValueError(f"max_switches must be >= 1; got {self.max_switches}")
         if int(self.refresh_every) < 1:
             raise ValueError(f"refresh_every must be >= 1; got {self.refresh_every}")
@@ -131,7 +134,7 @@ class ExactSolver:
         until :meth:`commit`. ``delta = 0`` is a valid no-op proposal.
         """
         dtype = state.value.dtype
-        n, r = problem.num_states, int(self.max_switches)
+        n, r = problem.num_states, self._cap(problem)
         dv = delta * state.inverse[:, j]
         prop = ExactProposal(
             policy=state.policy,
@@ -188,6 +191,11 @@ class ExactSolver:
         return state._replace(value=state.value + dv, future=state.future + problem.gamma * dv)
 
     # ------------------------------------------------------------------ internals
+    def _cap(self, problem: Problem) -> int:
+        if self.max_switches is not None:
+            return int(self.max_switches)
+        return max(32, 16 * -(-problem.num_states // 128))
+
     def _tol(self, reward):
         return improvement_tolerance(reward.dtype) if self.tol is None else self.tol
 
@@ -217,7 +225,7 @@ class ExactSolver:
     def _improve(self, problem: Problem, prop: ExactProposal, reward):
         """Greedy single-state switches on the corrected inverse ``M + U Wᵀ``."""
         gamma, tol = problem.gamma, self._tol(reward)
-        n_actions, cap = problem.num_actions, int(self.max_switches)
+        n_actions, cap = problem.num_actions, self._cap(problem)
 
         def cond(p):
             return (self._max_advantage(p) > tol) & (p.rank < cap)

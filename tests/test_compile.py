@@ -58,6 +58,57 @@ def test_second_mcmc_run_compiles_nothing():
     np.testing.assert_array_equal(first, again)
 
 
+def test_mcmc_run_of_another_length_compiles_nothing():
+    # The record is filled RECORD_ROWS rows per call of one compiled loop, and the init is
+    # that of run_policywalk: no run length, warm-up or thinning is a static argument.
+    problem, demos = _chains.tabular_instance(seed=0)
+    _mcmc(problem, demos, 0, alpha=2.0)
+    with compilations() as names:
+        for warmup, samples, thinning in [(5, 7, 1), (0, 1500, 1), (11, 90, 3)]:
+            mcmc = MCMC(
+                PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5),
+                num_warmup=warmup,
+                num_samples=samples,
+                thinning=thinning,
+                progress_bar=False,
+            )
+            mcmc.run(jax.random.key(samples), problem, demos, alpha=2.0)
+            assert mcmc.get_samples()["reward"].shape == (samples // thinning, 3)
+    # What is left is numpyro's own reshaping of the samples (mcmc.py), one tiny
+    # program per new output shape; the chain's programs are not among them.
+    assert set(names) <= {"jit(broadcast_in_dim)", "jit(reshape)"}, names
+
+
+def test_a_record_longer_than_one_call_is_the_same_chain(monkeypatch):
+    from birl.inference import policywalk_loop
+
+    problem, demos = _chains.tabular_instance(seed=0)
+
+    def run():
+        mcmc = MCMC(
+            PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5),
+            num_warmup=13,
+            num_samples=50,
+            thinning=2,
+            progress_bar=False,
+        )
+        mcmc.run(jax.random.key(7), problem, demos, alpha=2.0, extra_fields=("lp",))
+        return mcmc.get_samples()["reward"], mcmc.get_extra_fields()["lp"], mcmc.last_state
+
+    whole = run()
+    monkeypatch.setattr(policywalk_loop, "RECORD_ROWS", 4)  # 25 rows: 7 calls
+    pieces = run()
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(pieces), strict=True):
+        np.testing.assert_array_equal(
+            np.asarray(jax.random.key_data(a) if _is_key(a) else a),
+            np.asarray(jax.random.key_data(b) if _is_key(b) else b),
+        )
+
+
+def _is_key(x):
+    return jnp.issubdtype(jnp.asarray(x).dtype, jax.dtypes.prng_key)
+
+
 def test_mcmc_run_of_another_shape_or_option_compiles_anew():
     problem, demos = _chains.tabular_instance(seed=0)
     _mcmc(problem, demos, 0, alpha=2.0)
@@ -130,3 +181,4 @@ def test_policy_iteration_compiles_once_per_shape():
     with compilations() as names:
         policy_iteration(problems[1], -jnp.arange(5.0))
     assert not any("loop" in n or "while" in n for n in names)
+

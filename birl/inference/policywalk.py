@@ -302,6 +302,18 @@ class PolicyWalk(MCMCKernel):
         )
 
     def init(self, rng_key, num_warmup, init_params, model_args, model_kwargs):
+        """The chain's initial :class:`KernelState`.
+
+        Called eagerly (as ``MCMC.run`` does) with a ``(Problem, Demonstrations)`` pair,
+        one key and no ``init_params``, it runs the compiled, cached init program of
+        :mod:`birl.inference.policywalk_loop` (one compilation per shape and options, none
+        on a second run) instead of executing the solver op by op; the state is the same.
+        """
+        plan = _policywalk_loop.init_plan(rng_key, init_params, model_args, model_kwargs)
+        if plan is not None:
+            problem, demos, kwargs = plan
+            leaves = _policywalk_loop.demo_leaves(problem, demos)
+            return _policywalk_loop.init(self, rng_key, num_warmup, problem, leaves, kwargs)
         return self.init_with(rng_key, num_warmup, init_params, model_args, model_kwargs)
 
     def init_with(

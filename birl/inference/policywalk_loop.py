@@ -241,6 +241,24 @@ def _gaussian_site(kernel, problem: Problem, demos, model_kwargs: dict):
     dtype = problem.transition.dtype
     kwargs = dict(model_kwargs, q_values=jnp.zeros((n, k), dtype))
     seeded = numpyro.handlers.seed(kernel.model, jax.random.key(0))
+    found = []
+
+    def probe(traced):  # abstractly first: running the model eagerly compiles each op
+        tr = numpyro.handlers.trace(seeded).get_trace(problem, traced, **kwargs)
+        site = tr.get("reward")
+        found.append(site is not None and site["type"] == "sample"
+                     and isinstance(site["fn"], dist.MultivariateNormal))  # fmt: skip
+        return 0
+
+    try:
+        traced = demos
+        if isinstance(demos, ArrayDemonstrations):
+            traced = ArrayDemonstrations(*(jnp.asarray(x) for x in demos.tree_flatten()[0]))
+        jax.eval_shape(probe, traced) if traced is not demos else probe(demos)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        found = [True]  # a model that reads its arguments with NumPy: look concretely
+    if not found[-1]:
+        return None
     tr = numpyro.handlers.trace(seeded).get_trace(problem, demos, **kwargs)
     site = tr.get("reward")
     if site is None or site["type"] != "sample":
@@ -283,8 +301,13 @@ def _record(state, fields, remove_sites):
     return tuple(values)
 
 
+#: Rows one call of the compiled loop records: :func:`collect` runs a longer record in
+#: calls of this many rows, so every run length shares one compilation.
+RECORD_ROWS = 1024
+
+
 @functools.partial(jax.jit, static_argnums=(0, 1))
-def _collect_program(spec, record, state, problem_arrays, demo_arrays, skip, count, steps):
+def _collect_program(spec, record, state, problem_arrays, demo_arrays, acc, skip, count, steps):
     kernel, kwargs, static = spec.value
     capacity, fields, remove_sites = record
     args = (_rebuild_problem(problem_arrays, static), ArrayDemonstrations(*demo_arrays))
@@ -305,7 +328,6 @@ def _collect_program(spec, record, state, problem_arrays, demo_arrays, skip, cou
         return jnp.zeros((capacity, *x.shape), dtype=x.dtype) * x[None, ...]
 
     rows = jax.tree.map(empty, _record(state, fields, remove_sites))
-    acc = jnp.zeros(jnp.shape(state.accept_prob), state.lp.dtype)
     state, acc = lax.fori_loop(0, skip, one, (state, acc))
     return lax.fori_loop(0, count, draw, (state, acc, rows))
 
@@ -330,17 +352,42 @@ def collect(
     all iterations run, and per field of ``fields`` (attribute names of the state, dotted
     for nested ones; ``"z"`` drops ``remove_sites``) an array of ``capacity`` rows, row
     ``i < count`` the field after block ``i`` (rows past ``count`` are zeros). ``skip``,
-    ``count`` and ``steps`` are traced: one compilation serves every run length.
+    ``count`` and ``steps`` are traced and the record is filled :data:`RECORD_ROWS` rows per
+    call of the compiled loop: one compilation serves every run length.
     """
     gaussian = getattr(state, "gaussian", None) is not None
     spec = _sample_spec(kernel, problem, model_kwargs, gaussian)
-    record = (int(capacity), tuple(fields), tuple(remove_sites))
+    record = (RECORD_ROWS, tuple(fields), tuple(remove_sites))
     arrays = problem_leaves(problem)[0]
     i32 = functools.partial(jnp.asarray, dtype=jnp.int32)
     demo_arrays = tuple(jnp.asarray(x) for x in demo_arrays)
-    return _collect_program(
-        spec, record, state, arrays, demo_arrays, i32(skip), i32(count), i32(steps)
-    )
+    count, capacity = int(count), int(capacity)
+    if not 0 <= count <= capacity:
+        raise ValueError(f"count must lie in [0, capacity={capacity}]; got {count}")
+    acc = jnp.zeros(jnp.shape(state.accept_prob), state.lp.dtype)
+    pieces, done = [], 0
+    while True:
+        n = min(RECORD_ROWS, count - done)
+        state, acc, rows = _collect_program(
+            spec, record, state, arrays, demo_arrays, acc, i32(skip if done == 0 else 0),
+            i32(n), i32(steps),
+        )  # fmt: skip
+        pieces.append(rows)
+        done += n
+        if done >= count:
+            break
+    if len(pieces) == 1 and capacity == RECORD_ROWS:
+        return state, acc, pieces[0]
+
+    def join(*parts):  # on the host: slicing on the device would compile for every length
+        out = np.zeros((capacity, *parts[0].shape[1:]), parts[0].dtype)
+        for i, part in enumerate(parts):
+            lo = i * RECORD_ROWS
+            hi = min(lo + RECORD_ROWS, count)
+            out[lo:hi] = np.asarray(part)[: hi - lo]
+        return jax.device_put(out)  # (``jnp.asarray`` would compile a copy per shape)
+
+    return state, acc, jax.tree.map(join, *pieces)
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -380,6 +427,26 @@ def init(kernel, rng_key, num_warmup, problem: Problem, demo_arrays, model_kwarg
         # A model that reads its arguments with NumPy: initialised eagerly.
         args = (problem, ArrayDemonstrations(*demo_arrays))
         return kernel.init(rng_key, num_warmup, None, args, dict(model_kwargs))
+
+
+def init_plan(rng_key, init_params, model_args, model_kwargs):
+    """``(problem, demos, kwargs)`` when a kernel's ``init`` can run :func:`init` (one key,
+    no ``init_params``, a ``(Problem, Demonstrations)`` pair, called outside any JAX
+    transformation), else ``None``."""
+    if init_params is not None or _under_transform():
+        return None
+    typed = jnp.issubdtype(jnp.asarray(rng_key).dtype, jax.dtypes.prng_key)
+    if jnp.ndim(rng_key) != (0 if typed else 1):
+        return None
+    args, kwargs = tuple(model_args or ()), dict(model_kwargs or {})
+    if not (
+        len(args) == 2
+        and isinstance(args[0], Problem)
+        and isinstance(args[1], Demonstrations)
+        and not ({"problem", "demos"} & set(kwargs))
+    ):
+        return None
+    return args[0], args[1], kwargs
 
 
 def clear_compiled() -> None:

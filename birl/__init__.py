@@ -16,9 +16,17 @@ from __future__ import annotations
 
 import importlib.util
 
+from birl.compilation_cache import enable_compilation_cache
+
 __version__ = "0.1.0"
 
-__all__ = ["MissingExtraError", "__version__", "has_module", "require_extra"]
+__all__ = [
+    "MissingExtraError",
+    "__version__",
+    "enable_compilation_cache",
+    "has_module",
+    "require_extra",
+]
 
 
 class MissingExtraError(ImportError):

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import contextlib
 import linecache
+import os
 import re
 import sys
 import traceback
@@ -467,6 +468,10 @@ def main(argv=None) -> None:
     """Entry point of the ``birl`` script (``python -m birl``); see the module docstring for
     the exit status."""
     _STATE["debug"] = False
+    if os.environ.get("BIRL_COMPILATION_CACHE"):
+        from birl.compilation_cache import enable_compilation_cache
+
+        enable_compilation_cache(os.environ["BIRL_COMPILATION_CACHE"])
     with warnings.catch_warnings():
         warnings.showwarning = _show_warning(warnings.showwarning)
         try:

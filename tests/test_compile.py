@@ -182,3 +182,46 @@ def test_policy_iteration_compiles_once_per_shape():
         policy_iteration(problems[1], -jnp.arange(5.0))
     assert not any("loop" in n or "while" in n for n in names)
 
+
+_CACHED_RUN = """
+import sys, jax
+from birl.compilation_cache import enable_compilation_cache
+enable_compilation_cache(sys.argv[1], min_compile_seconds=0)
+seen = {"hits": 0, "misses": 0}
+def listen(event, **kw):
+    for name in seen:
+        seen[name] += event == "/jax/compilation_cache/cache_" + name
+jax.monitoring.register_event_listener(listen)
+sys.path.insert(0, sys.argv[2])
+import _chains
+from numpyro.infer import MCMC
+from birl.inference import ExactSolver, PolicyWalk
+from birl.models import birl_model
+problem, demos = _chains.tabular_instance(seed=0)
+mcmc = MCMC(PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5), num_warmup=5,
+            num_samples=10, progress_bar=False)
+mcmc.run(jax.random.key(0), problem, demos, alpha=2.0)
+print(seen["hits"], seen["misses"])
+"""
+
+
+def test_compilation_cache_serves_a_new_process(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    cache = tmp_path / "cache"
+    here = str(Path(__file__).parent)
+    env = {**__import__("os").environ, "JAX_PLATFORMS": "cpu"}
+
+    def run():
+        cmd = [sys.executable, "-c", _CACHED_RUN, str(cache), here]
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return out.stdout
+
+    hits, misses = map(int, run().split())
+    assert hits == 0 and misses > 0
+    assert any(cache.iterdir())
+    hits, misses = map(int, run().split())  # every program read back from the cache
+    assert hits > 0 and misses == 0

@@ -4,9 +4,12 @@ For each problem, one chain (``JAX_PLATFORMS=cpu``, one XLA thread):
 
 * **end to end**: ``MCMC(PolicyWalk(...), progress_bar=False).run`` of ``--proposals``
   iterations, a first one (compilation included; the XLA compile seconds are printed) and
-  a second one on a new ``MCMC`` object with another key (it should compile nothing);
+  a second one on a new ``MCMC`` object with another key and another length (it should
+  compile nothing but numpyro's reshaping of the samples);
 * **compiled**: the kernel step alone, ``lax.scan`` over a block of proposals compiled
-  once, then timed on a fresh block;
+  once, then timed on a fresh block: the default kernel (half the proposals redraw a
+  coordinate uniformly over the box, plus the shift move) and the ±δ walk alone
+  (``redraw_prob=0, shift_move=False``), whose proposals are local and rarely re-solve;
 * **ValueWalk-style reference**: PolicyWalk as Ramachandran & Amir and the ValueWalk
   paper's ``PolicyWalkRamachandran`` run it, written here in NumPy: the optimal policy is
   cached; each proposal evaluates it for the proposed reward (a linear solve) and only
@@ -69,9 +72,11 @@ def end_to_end_rate(problem, demos, *, step, num, key=0, **model_kwargs):
     return num / dt, sum(compiled), len(compiled)
 
 
-def compiled_rate(problem, demos, *, step, num, key=0, **model_kwargs):
-    """Proposals/s of the compiled PolicyWalk step (one chain), compile excluded."""
-    kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=step)
+def compiled_rate(problem, demos, *, step, num, key=0, local=False, **model_kwargs):
+    """Proposals/s of the compiled PolicyWalk step (one chain), compile excluded
+    (``local``: the ±δ walk alone, no redraw or shift move)."""
+    moves = dict(redraw_prob=0.0, shift_move=False) if local else {}
+    kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=step, **moves)
     args, kwargs = (problem, demos), model_kwargs
     state = kernel.init(jax.random.key(key), 0, None, args, kwargs)
 
@@ -220,9 +225,12 @@ def main():
             problem, demos, step=step, num=args.proposals, key=0, **kw
         )
         second, compile_2, n_second = end_to_end_rate(
-            problem, demos, step=step, num=args.proposals, key=1, **kw
+            problem, demos, step=step, num=args.proposals // 2 + 7, key=1, **kw
         )
         fast, stale, _ = compiled_rate(problem, demos, step=step, num=args.proposals, **kw)
+        local, stale_local, _ = compiled_rate(
+            problem, demos, step=step, num=args.proposals, local=True, **kw
+        )
         vw, resolved = valuewalk_rate(problem, demos, step=step, num=args.reference_proposals, **kw)
         slow = naive_rate(problem, demos, step=step, num=args.naive_proposals, **kw)
         rows.append(
@@ -233,6 +241,7 @@ def main():
                 compile_s=compile_s,
                 compiles_second=n_second,
                 compiled=fast,
+                compiled_local=local,
                 valuewalk=vw,
                 naive=slow,
                 stale=stale,
@@ -246,6 +255,7 @@ def main():
             f"{compile_2:.2f} s)   x{second / vw:,.1f} ValueWalk-style\n"
             f"  compiled step    {fast:10,.0f} prop/s  (stale {stale:.2f})"
             f"   x{fast / vw:,.1f} ValueWalk-style, x{fast / slow:,.0f} naive\n"
+            f"  compiled, ±δ only{local:10,.0f} prop/s  (stale {stale_local:.2f})\n"
             f"  ValueWalk-style  {vw:10,.1f} prop/s  (re-solved {resolved:.2f})\n"
             f"  naive NumPy VI   {slow:10,.1f} prop/s",
             flush=True,

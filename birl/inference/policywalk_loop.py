@@ -307,7 +307,7 @@ RECORD_ROWS = 1024
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
-def _collect_program(spec, record, state, problem_arrays, demo_arrays, acc, skip, count, steps):
+def _collect_program(spec, record, state, problem_arrays, demo_arrays, acc, count, steps):
     kernel, kwargs, static = spec.value
     capacity, fields, remove_sites = record
     args = (_rebuild_problem(problem_arrays, static), ArrayDemonstrations(*demo_arrays))
@@ -327,8 +327,9 @@ def _collect_program(spec, record, state, problem_arrays, demo_arrays, acc, skip
         x = jnp.asarray(x)
         return jnp.zeros((capacity, *x.shape), dtype=x.dtype) * x[None, ...]
 
+    # One copy of the step: the warm-up (``skip``) is a call of its own, a single block of
+    # ``skip`` steps whose row is dropped (two loops would compile the step twice).
     rows = jax.tree.map(empty, _record(state, fields, remove_sites))
-    state, acc = lax.fori_loop(0, skip, one, (state, acc))
     return lax.fori_loop(0, count, draw, (state, acc, rows))
 
 
@@ -365,13 +366,16 @@ def collect(
     if not 0 <= count <= capacity:
         raise ValueError(f"count must lie in [0, capacity={capacity}]; got {count}")
     acc = jnp.zeros(jnp.shape(state.accept_prob), state.lp.dtype)
+    if int(skip) > 0:
+        state, acc, _ = _collect_program(
+            spec, record, state, arrays, demo_arrays, acc, i32(1), i32(skip)
+        )
     pieces, done = [], 0
     while True:
         n = min(RECORD_ROWS, count - done)
         state, acc, rows = _collect_program(
-            spec, record, state, arrays, demo_arrays, acc, i32(skip if done == 0 else 0),
-            i32(n), i32(steps),
-        )  # fmt: skip
+            spec, record, state, arrays, demo_arrays, acc, i32(n), i32(steps)
+        )
         pieces.append(rows)
         done += n
         if done >= count:

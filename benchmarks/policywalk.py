@@ -10,6 +10,9 @@ For each problem, one chain (``JAX_PLATFORMS=cpu``, one XLA thread):
   once, then timed on a fresh block: the default kernel (half the proposals redraw a
   coordinate uniformly over the box, plus the shift move) and the ±δ walk alone
   (``redraw_prob=0, shift_move=False``), whose proposals are local and rarely re-solve;
+  the default kernel twice: with the Threefry hash unrolled, as ``MCMC.run`` compiles it
+  (:mod:`birl.inference._threefry`), and with JAX's default rolled CPU lowering (same
+  draws), with each one's compile seconds;
 * **ValueWalk-style reference**: PolicyWalk as Ramachandran & Amir and the ValueWalk
   paper's ``PolicyWalkRamachandran`` run it, written here in NumPy: the optimal policy is
   cached; each proposal evaluates it for the proposed reward (a linear solve) and only
@@ -27,6 +30,7 @@ Run: ``python benchmarks/policywalk.py [--proposals N] [--reference-proposals N]
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import time
 
@@ -46,6 +50,7 @@ from numpyro.infer import MCMC  # noqa: E402
 
 from birl.domains import objectworld  # noqa: E402
 from birl.inference import ExactSolver, PolicyWalk  # noqa: E402
+from birl.inference._threefry import unrolled_threefry  # noqa: E402
 from birl.models import birl_model  # noqa: E402
 
 BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
@@ -72,27 +77,36 @@ def end_to_end_rate(problem, demos, *, step, num, key=0, **model_kwargs):
     return num / dt, sum(compiled), len(compiled)
 
 
-def compiled_rate(problem, demos, *, step, num, key=0, local=False, **model_kwargs):
-    """Proposals/s of the compiled PolicyWalk step (one chain), compile excluded
-    (``local``: the ±δ walk alone, no redraw or shift move)."""
+def compiled_rate(problem, demos, *, step, num, key=0, local=False, unrolled=True, **model_kwargs):
+    """Proposals/s of the compiled PolicyWalk step (one chain), compile excluded: the best
+    of two timed blocks of ``num // 2`` proposals (``local``: the ±δ walk alone, no redraw
+    or shift move; ``unrolled``: the Threefry hash unrolled, as ``MCMC.run`` compiles it,
+    else JAX's default rolled CPU lowering). Returns the rate, the share of proposals that
+    called the solver and the compile seconds."""
     moves = dict(redraw_prob=0.0, shift_move=False) if local else {}
     kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=step, **moves)
     args, kwargs = (problem, demos), model_kwargs
     state = kernel.init(jax.random.key(key), 0, None, args, kwargs)
 
-    @jax.jit
     def block(state):
         def body(st, _):
             st = kernel.sample(st, args, kwargs)
             return st, st.solver_called
 
-        return jax.lax.scan(body, state, None, length=num)
+        return jax.lax.scan(body, state, None, length=num // 2)
 
-    state, _ = jax.block_until_ready(block(state))  # compile + burn-in block
     t0 = time.perf_counter()
-    state, called = jax.block_until_ready(block(state))
-    dt = time.perf_counter() - t0
-    return num / dt, float(np.mean(called)), float(state.accept_prob)
+    with unrolled_threefry() if unrolled else contextlib.nullcontext():
+        block = jax.jit(block).lower(state).compile()
+    compile_s = time.perf_counter() - t0
+    state, _ = jax.block_until_ready(block(state))  # burn-in block
+    times, called = [], []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        state, c = jax.block_until_ready(block(state))
+        times.append(time.perf_counter() - t0)
+        called.append(np.asarray(c))
+    return (num // 2) / min(times), float(np.mean(called)), compile_s
 
 
 def naive_rate(problem, demos, *, step, num, r_max, alpha, seed=0, tol=1e-6):
@@ -227,7 +241,10 @@ def main():
         second, compile_2, n_second = end_to_end_rate(
             problem, demos, step=step, num=args.proposals // 2 + 7, key=1, **kw
         )
-        fast, stale, _ = compiled_rate(problem, demos, step=step, num=args.proposals, **kw)
+        fast, stale, c_fast = compiled_rate(problem, demos, step=step, num=args.proposals, **kw)
+        rolled, _, c_rolled = compiled_rate(
+            problem, demos, step=step, num=args.proposals, unrolled=False, **kw
+        )
         local, stale_local, _ = compiled_rate(
             problem, demos, step=step, num=args.proposals, local=True, **kw
         )
@@ -241,6 +258,7 @@ def main():
                 compile_s=compile_s,
                 compiles_second=n_second,
                 compiled=fast,
+                compiled_rolled=rolled,
                 compiled_local=local,
                 valuewalk=vw,
                 naive=slow,
@@ -255,6 +273,8 @@ def main():
             f"{compile_2:.2f} s)   x{second / vw:,.1f} ValueWalk-style\n"
             f"  compiled step    {fast:10,.0f} prop/s  (stale {stale:.2f})"
             f"   x{fast / vw:,.1f} ValueWalk-style, x{fast / slow:,.0f} naive\n"
+            f"  compiled, rolled {rolled:10,.0f} prop/s  (JAX's default CPU hash; unrolled"
+            f" x{fast / rolled:.2f}, compile {c_fast:.1f} s vs {c_rolled:.1f} s)\n"
             f"  compiled, ±δ only{local:10,.0f} prop/s  (stale {stale_local:.2f})\n"
             f"  ValueWalk-style  {vw:10,.1f} prop/s  (re-solved {resolved:.2f})\n"
             f"  naive NumPy VI   {slow:10,.1f} prop/s",

@@ -225,3 +225,22 @@ def test_compilation_cache_serves_a_new_process(tmp_path):
     assert any(cache.iterdir())
     hits, misses = map(int, run().split())  # every program read back from the cache
     assert hits > 0 and misses == 0
+
+
+def test_unrolled_threefry_draws_the_same_bits_without_a_loop():
+    from birl.inference._threefry import unrolled_threefry
+
+    def draw(key):
+        a, b = jax.random.split(key)
+        return jax.random.uniform(a, (3,)), jax.random.randint(b, (), 0, 7)
+
+    key = jax.random.key(11)
+    rolled = jax.jit(draw).lower(key).compile()
+    with unrolled_threefry() as installed:
+        unrolled = jax.jit(lambda k: draw(k)).lower(key).compile()
+    assert installed  # this JAX has the lowering registry the module patches
+    assert "while(" in rolled.as_text() and "while(" not in unrolled.as_text()
+    for x, y in zip(rolled(key), unrolled(key), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # outside the scope, JAX's default (rolled) lowering is back
+    assert "while(" in jax.jit(lambda k: draw(k)).lower(key).compile().as_text()

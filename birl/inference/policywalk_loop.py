@@ -44,6 +44,7 @@ import numpyro.infer.mcmc as _numpyro_mcmc
 from jax import lax
 from numpyro.util import nested_attrgetter
 
+from birl.inference._threefry import unrolled_threefry
 from birl.models.demonstrations import Demonstrations
 from birl.models.likelihood import birl_model
 from birl.models.problem import Problem
@@ -366,16 +367,19 @@ def collect(
     if not 0 <= count <= capacity:
         raise ValueError(f"count must lie in [0, capacity={capacity}]; got {count}")
     acc = jnp.zeros(jnp.shape(state.accept_prob), state.lp.dtype)
+
+    def run(state, acc, n, steps):  # the hash unrolled: faster, the same bits
+        with unrolled_threefry():
+            return _collect_program(
+                spec, record, state, arrays, demo_arrays, acc, i32(n), i32(steps)
+            )
+
     if int(skip) > 0:
-        state, acc, _ = _collect_program(
-            spec, record, state, arrays, demo_arrays, acc, i32(1), i32(skip)
-        )
+        state, acc, _ = run(state, acc, 1, skip)
     pieces, done = [], 0
     while True:
         n = min(RECORD_ROWS, count - done)
-        state, acc, rows = _collect_program(
-            spec, record, state, arrays, demo_arrays, acc, i32(n), i32(steps)
-        )
+        state, acc, rows = run(state, acc, n, steps)
         pieces.append(rows)
         done += n
         if done >= count:

@@ -227,14 +227,18 @@ class ExactSolver:
     def _improve(self, problem: Problem, prop: ExactProposal, reward):
         """Greedy single-state switches on the corrected inverse ``M + U W``."""
         gamma, tol = problem.gamma, self._tol(reward)
-        n_actions, cap = problem.num_actions, self._cap(problem)
+        cap = self._cap(problem)
 
         def cond(p):
             return (self._max_advantage(p) > tol) & (p.rank < cap)
 
         def body(p):
-            flat = jnp.argmax(self._advantages(p))
-            s, k = flat // n_actions, (flat % n_actions).astype(jnp.int32)
+            # The first largest advantage in row-major order, found row first: the flat
+            # argmax over S·K entries is a slow variadic reduction on the CPU (4× slower at
+            # 625 × 32); the row maxima are a plain one. Same (s, k).
+            adv = self._advantages(p)
+            s = jnp.argmax(jnp.max(adv, axis=1))
+            k = jnp.argmax(adv[s]).astype(jnp.int32)
             old, m0 = p.policy[s], p.inverse
             m_s = m0[:, s] + p.u @ p.w[:, s]
             d_m = problem.row_difference_dot(s, k, old, m0)

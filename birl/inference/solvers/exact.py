@@ -148,10 +148,11 @@ class ExactSolver:
             refactor=jnp.array(False),
             inverse=state.inverse,
         )
-        stale = self._max_advantage(prop) > self._tol(reward)
+        best = self._best_switch(prop)
+        stale = best[0] > self._tol(reward)
         # No conditional around the inverse (XLA would copy it): the switch loop simply runs
         # zero times when the policy is still optimal.
-        prop = self._improve(problem, prop, reward)
+        prop = self._improve(problem, prop, reward, best)
         return prop, self.q_values(problem, prop, reward), SolveInfo(stale, prop.rank)
 
     def commit(
@@ -206,8 +207,14 @@ class ExactSolver:
         s = jnp.arange(st.policy.shape[0])
         return st.future - st.future[s, st.policy][:, None]
 
-    def _max_advantage(self, st):
-        return jnp.max(self._advantages(st))
+    def _best_switch(self, st):
+        """``(max advantage, s, k)``: the first largest advantage in row-major order, found
+        row first (the flat argmax over S·K entries is a slow variadic reduction on the CPU,
+        4× slower at 625 × 32; the row maxima are a plain one)."""
+        adv = self._advantages(st)
+        rows = jnp.max(adv, axis=1)
+        s = jnp.argmax(rows)
+        return rows[s], s, jnp.argmax(adv[s]).astype(jnp.int32)
 
     def _fresh(self, problem, policy, reward, m=None) -> ExactPolicyState:
         """The state of ``policy`` from scratch. Inside the compiled step the inverse is built
@@ -224,21 +231,23 @@ class ExactSolver:
             jnp.zeros((), jnp.int32),
         )
 
-    def _improve(self, problem: Problem, prop: ExactProposal, reward):
-        """Greedy single-state switches on the corrected inverse ``M + U W``."""
+    def _improve(self, problem: Problem, prop: ExactProposal, reward, best):
+        """Greedy single-state switches on the corrected inverse ``M + U W``, starting from
+        ``best`` (:meth:`_best_switch` of ``prop``); each switch finds the next one, so the
+        advantages are computed once per switch."""
         gamma, tol = problem.gamma, self._tol(reward)
         cap = self._cap(problem)
 
-        def cond(p):
-            return (self._max_advantage(p) > tol) & (p.rank < cap)
+        def cond(c):
+            p, (adv, _, _) = c
+            return (adv > tol) & (p.rank < cap)
 
-        def body(p):
-            # The first largest advantage in row-major order, found row first: the flat
-            # argmax over S·K entries is a slow variadic reduction on the CPU (4× slower at
-            # 625 × 32); the row maxima are a plain one. Same (s, k).
-            adv = self._advantages(p)
-            s = jnp.argmax(jnp.max(adv, axis=1))
-            k = jnp.argmax(adv[s]).astype(jnp.int32)
+        def body(c):
+            p, (_, s, k) = c
+            p = switch(p, s, k)
+            return p, self._best_switch(p)
+
+        def switch(p, s, k):
             old, m0 = p.policy[s], p.inverse
             m_s = m0[:, s] + p.u @ p.w[:, s]
             d_m = problem.row_difference_dot(s, k, old, m0)
@@ -255,7 +264,7 @@ class ExactSolver:
                 rank=p.rank + 1,
             )
 
-        p = lax.while_loop(cond, body, prop)
+        p, (adv, _, _) = lax.while_loop(cond, body, (prop, best))
 
         def finish(p):  # overflow: finish by policy iteration, recompute the inverse on commit
             policy, value, _ = policy_iteration(problem, reward, p.policy)
@@ -270,6 +279,6 @@ class ExactSolver:
         p, _ = lax.while_loop(
             lambda c: c[1],
             lambda c: (finish(c[0]), jnp.array(False)),
-            (p, self._max_advantage(p) > tol),
+            (p, adv > tol),
         )
         return p

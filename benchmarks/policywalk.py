@@ -7,8 +7,9 @@ For each problem, one chain (``JAX_PLATFORMS=cpu``, one XLA thread):
   a second one on a new ``MCMC`` object with another key and another length (it should
   compile nothing but numpyro's reshaping of the samples);
 * **compiled**: the kernel step alone, ``lax.scan`` over a block of proposals compiled
-  once, then timed on a fresh block: the default kernel (half the proposals redraw a
-  coordinate uniformly over the box, plus the shift move) and the ±δ walk alone
+  once, then timed on two fresh blocks (the faster counts): the default kernel (half the
+  proposals redraw a coordinate uniformly over the box, plus the shift move) and the ±δ
+  walk alone
   (``redraw_prob=0, shift_move=False``), whose proposals are local and rarely re-solve;
   the default kernel twice: with the Threefry hash unrolled, as ``MCMC.run`` compiles it
   (:mod:`birl.inference._threefry`), and with JAX's default rolled CPU lowering (same

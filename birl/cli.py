@@ -53,6 +53,8 @@ import typer
 import typer.main
 from typer.core import TyperArgument, TyperOption
 
+from birl.compilation_cache import enable_compilation_cache
+
 # Plain (click-style) help: no boxes that cut long option names and defaults at 80 columns.
 app = typer.Typer(
     help="Bayesian inverse reinforcement learning with continuous actions.",
@@ -468,10 +470,8 @@ def main(argv=None) -> None:
     """Entry point of the ``birl`` script (``python -m birl``); see the module docstring for
     the exit status."""
     _STATE["debug"] = False
-    if os.environ.get("BIRL_COMPILATION_CACHE"):
-        from birl.compilation_cache import enable_compilation_cache
-
-        enable_compilation_cache(os.environ["BIRL_COMPILATION_CACHE"])
+    if cache := os.environ.get("BIRL_COMPILATION_CACHE"):
+        enable_compilation_cache(cache)
     with warnings.catch_warnings():
         warnings.showwarning = _show_warning(warnings.showwarning)
         try:

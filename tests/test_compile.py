@@ -11,6 +11,7 @@ from numpyro.infer import MCMC
 from birl.inference import ExactSolver, PolicyWalk
 from birl.inference.checkpoint import clear_compiled_cache, run_policywalk
 from birl.inference.converge import run_until_converged
+from birl.inference.policywalk_core import _is_typed_key
 from birl.models import birl_model
 from birl.models.gp_prior import GPPrior
 
@@ -33,15 +34,13 @@ def compilations():
         jax.monitoring.unregister_event_duration_listener(listen)
 
 
+def _policywalk_mcmc(num_warmup, num_samples, **kw):
+    kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5)
+    return MCMC(kernel, num_warmup=num_warmup, num_samples=num_samples, progress_bar=False, **kw)
+
+
 def _mcmc(problem, demos, key, **kw):
-    mcmc = MCMC(
-        PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5),
-        num_warmup=30,
-        num_samples=40,
-        num_chains=2,
-        chain_method="sequential",
-        progress_bar=False,
-    )
+    mcmc = _policywalk_mcmc(30, 40, num_chains=2, chain_method="sequential")
     mcmc.run(jax.random.key(key), problem, demos, **kw)
     return np.asarray(mcmc.get_samples()["reward"])
 
@@ -65,13 +64,7 @@ def test_mcmc_run_of_another_length_compiles_nothing():
     _mcmc(problem, demos, 0, alpha=2.0)
     with compilations() as names:
         for warmup, samples, thinning in [(5, 7, 1), (0, 1500, 1), (11, 90, 3)]:
-            mcmc = MCMC(
-                PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5),
-                num_warmup=warmup,
-                num_samples=samples,
-                thinning=thinning,
-                progress_bar=False,
-            )
+            mcmc = _policywalk_mcmc(warmup, samples, thinning=thinning)
             mcmc.run(jax.random.key(samples), problem, demos, alpha=2.0)
             assert mcmc.get_samples()["reward"].shape == (samples // thinning, 3)
     # What is left is numpyro's own reshaping of the samples (mcmc.py), one tiny
@@ -85,13 +78,7 @@ def test_a_record_longer_than_one_call_is_the_same_chain(monkeypatch):
     problem, demos = _chains.tabular_instance(seed=0)
 
     def run():
-        mcmc = MCMC(
-            PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5),
-            num_warmup=13,
-            num_samples=50,
-            thinning=2,
-            progress_bar=False,
-        )
+        mcmc = _policywalk_mcmc(13, 50, thinning=2)
         mcmc.run(jax.random.key(7), problem, demos, alpha=2.0, extra_fields=("lp",))
         return mcmc.get_samples()["reward"], mcmc.get_extra_fields()["lp"], mcmc.last_state
 
@@ -100,13 +87,9 @@ def test_a_record_longer_than_one_call_is_the_same_chain(monkeypatch):
     pieces = run()
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(pieces), strict=True):
         np.testing.assert_array_equal(
-            np.asarray(jax.random.key_data(a) if _is_key(a) else a),
-            np.asarray(jax.random.key_data(b) if _is_key(b) else b),
+            np.asarray(jax.random.key_data(a) if _is_typed_key(a) else a),
+            np.asarray(jax.random.key_data(b) if _is_typed_key(b) else b),
         )
-
-
-def _is_key(x):
-    return jnp.issubdtype(jnp.asarray(x).dtype, jax.dtypes.prng_key)
 
 
 def test_mcmc_run_of_another_shape_or_option_compiles_anew():

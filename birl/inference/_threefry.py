@@ -7,8 +7,8 @@ accept test, the shift move), and under XLA's CPU runtime each iteration of each
 loops is several separately dispatched thunks: at 256 states the rolled hash costs about a
 third of a ±δ step. :func:`unrolled_threefry` lowers the hash unrolled (the same arithmetic,
 so the same bits: the draws do not change) for the programs compiled in its scope, at the
-price of about 1.3 s more compilation of a 256-state chain (measured by
-``benchmarks/policywalk.py``, which reports both).
+price of 0.5–2 s more compilation of a chain (``benchmarks/policywalk.py`` reports both
+lowerings' step rates and compile times).
 
 The rule is switched per thread, by a flag read when JAX lowers a program, so programs
 compiled elsewhere (the user's own, other threads) keep JAX's default. It uses JAX's private

@@ -45,6 +45,7 @@ from jax import lax
 from numpyro.util import nested_attrgetter
 
 from birl.inference._threefry import unrolled_threefry
+from birl.inference.policywalk_core import _is_typed_key
 from birl.models.demonstrations import Demonstrations
 from birl.models.likelihood import birl_model
 from birl.models.problem import Problem
@@ -242,30 +243,25 @@ def _gaussian_site(kernel, problem: Problem, demos, model_kwargs: dict):
     dtype = problem.transition.dtype
     kwargs = dict(model_kwargs, q_values=jnp.zeros((n, k), dtype))
     seeded = numpyro.handlers.seed(kernel.model, jax.random.key(0))
-    found = []
 
-    def probe(traced):  # abstractly first: running the model eagerly compiles each op
-        tr = numpyro.handlers.trace(seeded).get_trace(problem, traced, **kwargs)
-        site = tr.get("reward")
-        found.append(site is not None and site["type"] == "sample"
-                     and isinstance(site["fn"], dist.MultivariateNormal))  # fmt: skip
-        return 0
+    def reward_fn(d):
+        site = numpyro.handlers.trace(seeded).get_trace(problem, d, **kwargs).get("reward")
+        return site["fn"] if site is not None and site["type"] == "sample" else None
 
-    try:
-        traced = demos
-        if isinstance(demos, ArrayDemonstrations):
-            traced = ArrayDemonstrations(*(jnp.asarray(x) for x in demos.tree_flatten()[0]))
-        jax.eval_shape(probe, traced) if traced is not demos else probe(demos)
-    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
-        found = [True]  # a model that reads its arguments with NumPy: look concretely
-    if not found[-1]:
-        return None
-    tr = numpyro.handlers.trace(seeded).get_trace(problem, demos, **kwargs)
-    site = tr.get("reward")
-    if site is None or site["type"] != "sample":
-        return None
-    gaussian = _gaussian_from_site(site["fn"], n, dtype)
-    return None if gaussian is None else (site["fn"], gaussian)
+    if isinstance(demos, ArrayDemonstrations):
+        # Abstractly first: running the model eagerly compiles each of its ops, and only a
+        # full-Gaussian prior needs the concrete look below.
+        kinds = []
+        traced = ArrayDemonstrations(*(jnp.asarray(x) for x in demos.tree_flatten()[0]))
+        try:
+            jax.eval_shape(lambda d: kinds.append(type(reward_fn(d))) or 0, traced)
+        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+            kinds = [dist.MultivariateNormal]  # the model reads its arguments with NumPy
+        if not issubclass(kinds[-1], dist.MultivariateNormal):
+            return None
+    fn = reward_fn(demos)
+    gaussian = None if fn is None else _gaussian_from_site(fn, n, dtype)
+    return None if gaussian is None else (fn, gaussian)
 
 
 class _ReplaceSite:
@@ -376,14 +372,10 @@ def collect(
 
     if int(skip) > 0:
         state, acc, _ = run(state, acc, 1, skip)
-    pieces, done = [], 0
-    while True:
-        n = min(RECORD_ROWS, count - done)
-        state, acc, rows = run(state, acc, n, steps)
+    pieces = []
+    for lo in range(0, max(count, 1), RECORD_ROWS):  # one call even for count = 0
+        state, acc, rows = run(state, acc, min(RECORD_ROWS, count - lo), steps)
         pieces.append(rows)
-        done += n
-        if done >= count:
-            break
     if len(pieces) == 1 and capacity == RECORD_ROWS:
         return state, acc, pieces[0]
 
@@ -443,8 +435,7 @@ def init_plan(rng_key, init_params, model_args, model_kwargs):
     transformation), else ``None``."""
     if init_params is not None or _under_transform():
         return None
-    typed = jnp.issubdtype(jnp.asarray(rng_key).dtype, jax.dtypes.prng_key)
-    if jnp.ndim(rng_key) != (0 if typed else 1):
+    if jnp.ndim(rng_key) != (0 if _is_typed_key(rng_key) else 1):
         return None
     args, kwargs = tuple(model_args or ()), dict(model_kwargs or {})
     if not (

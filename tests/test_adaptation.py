@@ -46,13 +46,20 @@ def test_dual_averaging_moves_the_step_towards_the_target():
 def test_adaptation_reaches_the_target_then_samples_with_a_fixed_lattice_step():
     # A posterior sharp enough that the adapted step stays below the default cap (0.25).
     problem, demos = tabular_instance(num_demos=1000, alpha=10.0)
-    mcmc = _adapted_chain(problem, demos, warmup=3000, draws=6000, alpha=10.0)
+    fields = ("accept_prob", "step_size", "proposal_move")
+    mcmc = _adapted_chain(problem, demos, warmup=3000, draws=6000, alpha=10.0, extra_fields=fields)
     extra = mcmc.get_extra_fields(group_by_chain=True)
     step = np.asarray(extra["step_size"])
     for c in range(2):
         assert np.all(step[c] == step[c, 0])  # frozen after warm-up: a fixed MH kernel
         assert step[c, 0] <= 0.25 + 1e-6  # at most a quarter of the span (the default cap)
-        rate = float(np.mean(extra["accept_prob"][c]))
+        # Only the ±δ moves drive the adaptation (the redraws and shift moves do not), so the
+        # target 0.3 is their acceptance: the proposals that moved a state by one step. Over
+        # ~3,000 of them per chain it lay in 0.26–0.40 across keys 0–5 (autocorrelated
+        # draws, the dual-averaged δ), hence [0.2, 0.45].
+        one_step = np.isclose(np.abs(np.asarray(extra["proposal_move"][c])), step[c, 0])
+        assert one_step.sum() > 2000
+        rate = float(np.mean(np.asarray(extra["accept_prob"][c])[one_step]))
         assert 0.2 <= rate <= 0.45, rate
     r = np.asarray(mcmc.get_samples(group_by_chain=True)["reward"])
     for c in range(2):

@@ -1,6 +1,7 @@
 """Golden values and input validation for birl.models."""
 
 import math
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -278,23 +279,51 @@ def test_policy_iteration_ends_on_huge_float32_rewards(scale):
         assert not bool(out.converged) and float(out.tol) > 1e-5
 
 
+def _corridor(num_states=6):
+    """Left/right moves on a line, reward at the right end: from "all left", Howard's policy
+    iteration switches one more state per step, so it needs ``num_states`` steps."""
+    t = np.zeros((num_states, 2, num_states), np.float32)
+    for s in range(num_states):
+        t[s, 0, max(s - 1, 0)] = t[s, 1, min(s + 1, num_states - 1)] = 1.0
+    reward = np.zeros(num_states, np.float32)
+    reward[-1] = 1.0
+    return Problem.from_tabular(t, gamma=0.9), reward
+
+
 def test_policy_iteration_reports_and_warns_when_it_widens_its_tolerance():
-    p = _tie_problem()
-    r = np.full(4, 1e6, np.float32)
+    # Deterministic: the corridor's advantages (≥ 0.01) are far above float32 rounding, so
+    # with patience=1 the loop is still switching when the tolerance is widened.
+    p, r = _corridor()
+    ok = policy_iteration(p, r, full_output=True)
+    assert int(ok.num_iter) == 6 and bool(ok.converged) and float(ok.tol) == pytest.approx(1e-5)
     with pytest.warns(RuntimeWarning, match=r"policy iteration did not converge at tol=1e-05"):
-        pol, v, n = policy_iteration(p, r)
-    assert int(n) < 40 and pol.shape == (4,)
-    out = jax.jit(lambda r: policy_iteration(p, r, full_output=True))(r)
-    assert not bool(out.converged) and float(out.tol) > 1.0
+        pol, v, n = policy_iteration(p, r, patience=1)
+    np.testing.assert_array_equal(pol, ok.policy)  # still the optimum, here
+    out = jax.jit(lambda r: policy_iteration(p, r, patience=1, full_output=True))(r)
+    assert not bool(out.converged) and float(out.tol) > 1e-5
     np.testing.assert_array_equal(out.policy, pol)
     # A hard cap is reported the same way.
     with pytest.warns(RuntimeWarning, match="did not converge"):
         policy_iteration(p, r, max_iter=2)
-    # An ordinary reward converges at the plain tolerance, silently.
-    ok = policy_iteration(p, np.array([1.0, -0.5, 0.0, 0.3], np.float32), full_output=True)
-    assert bool(ok.converged) and float(ok.tol) == pytest.approx(1e-5)
     with pytest.raises(ValueError, match="max_iter must be an integer >= 1; got 0"):
         policy_iteration(p, r, max_iter=0)
+
+
+def test_policy_iteration_on_float32_ties_ends_and_says_whether_it_converged():
+    # A constant reward of 1e6 ties every candidate up to float32 rounding (≈ 1 at V = 1e7):
+    # on some CPUs the noise cycles the plain tolerance, on others it ties exactly. Either
+    # way the loop ends, and it warns exactly when it reports no convergence.
+    p = _tie_problem()
+    r = np.full(4, 1e6, np.float32)
+    out = jax.jit(lambda r: policy_iteration(p, r, full_output=True))(r)
+    assert int(out.num_iter) < 40
+    assert bool(out.converged) == (float(out.tol) == pytest.approx(1e-5))  # widened: not
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pol, _, _ = policy_iteration(p, r)
+    warned = any("did not converge" in str(w.message) for w in caught)
+    assert warned == (not bool(out.converged))
+    np.testing.assert_array_equal(out.policy, pol)
 
 
 def test_optimal_policy_and_evd_return_on_huge_rewards():

@@ -10,18 +10,25 @@ On thesis Object-World settings (K = 16, exact lifted tensor, α = 5, uniform pr
   10 chains' seeds (each chain has its own target; their spread is the solver's randomness).
 * **cold** — a cold solve for the true reward from the random and the lifted start: seconds
   and the relative L1 gap of ``V`` (closed-form ``T_π``) to the lifted optimum.
+* **warm re-solve cache** — on the 625-state, K = 32 thesis world, the random-walk
+  candidates' Monte Carlo rows of a ``resolve="warm"`` re-solve (11 sites × 625 states):
+  each drawn on its own (``cache_pooling=1``, 200 samples a site) against one pool shared by
+  multiple importance sampling (the default ``cache_pooling=3``, 67 a site): seconds,
+  simulator calls, the rows' mean L1 error against the closed-form rows and their median
+  effective sample size; then a whole warm re-solve (TRPO iterations included) both ways.
 * **delayed acceptance** — a chain of :class:`~birl.inference.DelayedAcceptance` (lattice
   step ``--step-size``, random-init TRPO): the share of proposals that reach stage 2, TRPO
   solves per 1,000 proposals, acceptance and proposals per second.
 
 Wall-clock on this machine's CPU (torch and XLA on one thread each).
 Run: ``python benchmarks/trpo.py [--settings 1,2] [--proposals N] [--solves N]
-[--step-size δ] [--only-chain]``.
+[--step-size δ] [--only-chain] [--only-cache]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import time
 
@@ -37,6 +44,8 @@ import numpy as np  # noqa: E402
 from birl.domains import objectworld  # noqa: E402
 from birl.inference.delayed_acceptance import delayed_acceptance  # noqa: E402
 from birl.inference.solvers.trpo import TRPOConfig, TRPOSolver  # noqa: E402
+from birl.inference.solvers.trpo_cache import coupled_rows, pooled_rows  # noqa: E402
+from birl.inference.solvers.trpo_config import walk_reach  # noqa: E402
 from birl.inference.solvers.trpo_policy import (  # noqa: E402
     num_parameters,
     policy_inputs,
@@ -128,6 +137,63 @@ def da_chain(world, demos, *, proposals, step_size=0.1, block=50, key=0):
     return float(passed.mean()), 1000.0 * solved.sum() / n, float(accepted.mean()), n / dt
 
 
+def warm_cache(*, reps=3):
+    """The random walk's rows of a warm re-solve on S = 625, each site alone vs pooled (MIS)."""
+    world = objectworld.thesis(n=25, num_colour1=8, num_colour2=8, num_candidates=32, seed=0)
+    problem, S = world.problem, world.num_states
+    space, sigma = problem.action_space, problem.sigma
+    pooled_cfg = TRPOConfig(resolve="warm")
+    alone_cfg = TRPOConfig(resolve="warm", cache_pooling=1.0)
+    r, h = walk_reach(pooled_cfg.walk_steps), pooled_cfg.walk_step_size
+    n_params = num_parameters(policy_inputs(problem, pooled_cfg).shape[1],
+                              pooled_cfg.hidden_sizes)  # fmt: skip
+    params = 0.1 * np.random.default_rng(0).standard_normal(n_params)
+    means, _ = policy_means(problem, params, pooled_cfg)
+    sites = space.wrap(means)[:, None] + h * np.arange(-r, r + 1)[None, :]
+    C = sites.shape[1]
+    exact_of = thesis_policy_transition(world.config)
+    exact = np.stack([exact_of(sites[:, c], sigma) for c in range(C)], axis=1)
+    n_alone = alone_cfg.cache_samples
+    n_pool = math.ceil(n_alone / pooled_cfg.cache_pooling)
+    out = {}
+    for name, fn, n in (("alone", coupled_rows, n_alone), ("pooled", pooled_rows, n_pool)):
+        times, errs, ess = [], [], None
+        for seed in range(reps):
+            t0 = time.perf_counter()
+            rows = fn(world.simulator, space, sites, [sigma] * C, n, seed)
+            times.append(time.perf_counter() - t0)
+            errs.append(np.abs(rows - exact).sum(-1).mean())
+        if name == "pooled":
+            ess = float(np.median(pooled_rows(world.simulator, space, sites, [sigma] * C, n, 0,
+                                              return_ess=True)[1]))  # fmt: skip
+        out[name] = (float(np.median(times)), S * C * n, float(np.mean(errs)), ess or float(n))
+    resolve = {}
+    for name, cfg in (("alone", alone_cfg), ("pooled", pooled_cfg)):
+        solver = TRPOSolver(world.simulator, config=cfg)
+        times = []
+        for seed in range(reps):
+            t0 = time.perf_counter()
+            solver.resolve_on_host(problem, True, params, world.true_reward, seed)
+            times.append(time.perf_counter() - t0)
+        resolve[name] = float(np.median(times))
+    return out, resolve
+
+
+def report_cache(reps):
+    """Print :func:`warm_cache`."""
+    rows, resolve = warm_cache(reps=reps)
+    print(f"warm re-solve cache, S = 625, 11 walk sites (median of {reps}):", flush=True)
+    for name, (sec, calls, err, ess) in rows.items():
+        print(f"  {name:6s}: {sec:.3f} s, {calls:,} simulator calls, rows' mean L1 error "
+              f"{err:.4f}, median effective samples per row {ess:.0f}", flush=True)  # fmt: skip
+    a, p = rows["alone"], rows["pooled"]
+    print(f"  pooled/alone: {a[0] / p[0]:.2f}x faster, {a[1] / p[1]:.2f}x fewer simulator "
+          f"calls, L1 error ratio {p[2] / a[2]:.2f}", flush=True)  # fmt: skip
+    print(f"  whole warm re-solve: alone {resolve['alone']:.3f} s, pooled "
+          f"{resolve['pooled']:.3f} s ({resolve['alone'] / resolve['pooled']:.2f}x)",
+          flush=True)  # fmt: skip
+
+
 def report_solves(world, demos, setting, solves):
     """Print the likelihood noise and the cold solves of one setting."""
     before, after, chains = likelihood_noise(world, demos, solves=solves)
@@ -147,8 +213,14 @@ def main():
     ap.add_argument("--solves", type=int, default=10, help="solves of the noise measurement")
     ap.add_argument("--step-size", type=float, default=0.1, help="lattice step (divides 1)")
     ap.add_argument("--only-chain", action="store_true", help="the delayed-acceptance chain only")
+    ap.add_argument("--only-cache", action="store_true", help="the warm re-solve cache only")
+    ap.add_argument("--reps", type=int, default=3, help="repeats of the cache timings")
     args = ap.parse_args()
     print(f"jax {jax.__version__}")
+    if not args.only_chain:
+        report_cache(args.reps)
+    if args.only_cache:
+        return
     for setting in [int(s) for s in args.settings.split(",")]:
         world = objectworld.thesis(setting=setting, seed=0)
         demos = world.demonstrations(jax.random.key(1))

@@ -261,6 +261,49 @@ def test_estimated_rows_match_exact_tensor():
     np.testing.assert_array_equal(twin[:, 0], twin[:, 1])  # common random numbers
 
 
+def test_pooled_rows_match_the_closed_form_with_fewer_simulator_calls():
+    """Multiple importance sampling over the random walk's sites (``pooled_rows``).
+
+    The thesis world's closed-form ``T`` of a Gaussian is the exact target. Tolerance: a
+    row's L1 error from n effective samples over ~9 successors is about
+    ``Σ_j sqrt(2 p_j (1 − p_j) / (π n))`` ≈ 0.06 at n = 200 (measured: 0.059 for
+    ``coupled_rows`` at 200 samples a column, 0.059 pooled at 57); 0.09 bounds the mean over
+    the 25 × 11 rows with room for the seed.
+    """
+    from birl.domains import objectworld
+    from birl.inference.solvers.trpo_cache import pooled_rows
+    from birl.inference.solvers.trpo_transition import thesis_policy_transition
+
+    world = objectworld.thesis(setting=1, seed=0)
+    space, S, sigma = world.problem.action_space, world.num_states, world.problem.sigma
+    exact_of = thesis_policy_transition(world.config)
+    start = np.random.default_rng(0).uniform(0, 2 * np.pi, S)
+    sites = start[:, None] + 0.1 * np.arange(-5, 6)[None, :]  # h = 0.1 = σ: overlapping
+    exact = np.stack([exact_of(sites[:, c], sigma) for c in range(11)], axis=1)
+    calls = []
+
+    def counted(states, actions, rng):
+        calls.append(len(states))
+        return world.simulator(states, actions, rng)
+
+    rows, ess = pooled_rows(counted, space, sites, [sigma] * 11, 57, 3, return_ess=True)
+    assert sum(calls) == S * 11 * 57  # 3.5x fewer than 200 a column
+    np.testing.assert_allclose(rows.sum(-1), 1.0, atol=1e-12)
+    assert np.abs(rows - exact).sum(-1).mean() < 0.09
+    # The pool gives every row several columns' worth of samples (the edges fewer).
+    assert np.median(ess[:, 1:-1]) > 2.5 * 57 and ess.min() > 57
+    again = pooled_rows(world.simulator, space, sites, [sigma] * 11, 57, 3)
+    np.testing.assert_array_equal(again, rows)  # a function of the seed
+    index, prob, cut = pooled_rows(world.simulator, space, sites, [sigma] * 11, 57, 3, 4)
+    assert index.shape == prob.shape == (S, 11, 4) and 0.0 <= cut < 0.5
+    # Far-apart columns share nothing: each row is then its own column's 57 samples.
+    apart = start[:, None] + np.array([0.0, 3.0])[None, :]
+    _, ess_apart = pooled_rows(world.simulator, space, apart, [sigma] * 2, 57, 3, return_ess=True)
+    np.testing.assert_allclose(ess_apart, 57, rtol=1e-6)
+    with pytest.raises(ValueError, match="cache_pooling must"):
+        TRPOConfig(cache_pooling=0.5)
+
+
 def test_walk_columns_recover_offsets(rng):
     space, h, n = ActionSpace.angle(), 0.1, 10
     r = walk_reach(n)

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
@@ -315,10 +316,11 @@ class TRPOSolver:
         (``resolve="warm"``): a TRPO solve warm-started from ``params``, after the
         improvement step towards ``targets`` if given. Then the policy's ``T_π``, ``(I −
         γT_π)⁻¹`` and — for ``resolve="warm"`` — the random-walk candidates' rows, drawn with
-        common random numbers (with ``resolve="scratch"`` the walk is not used and its rows
-        are placeholders). Returns a :class:`~birl.inference.solvers.trpo_cache.HostSolve`
-        in the problem's dtype (indices int32); ``width``: the successors ``B`` kept per walk
-        row (default :func:`~birl.inference.solvers.trpo_cache.walk_successors`).
+        common random numbers from one pool (``config.cache_pooling``; with
+        ``resolve="scratch"`` the walk is not used and its rows are placeholders). Returns
+        a :class:`~birl.inference.solvers.trpo_cache.HostSolve` in the problem's dtype
+        (indices int32); ``width``: the successors ``B`` kept per walk row (default
+        :func:`~birl.inference.solvers.trpo_cache.walk_successors`).
         """
         cfg, S, sim = self.config, problem.num_states, self.simulator
         dtype = np.dtype(problem.transition.dtype)
@@ -340,9 +342,12 @@ class TRPOSolver:
             r = walk_reach(cfg.walk_steps)
             sites = start[:, None] + cfg.walk_step_size * np.arange(-r, r + 1)[None, :]
             sigmas = np.full(2 * r + 1, problem.sigma)
-            index, prob, cut = tc.coupled_rows(
-                sim, problem.action_space, sites, sigmas, cfg.cache_samples, crn, B
-            )
+            if cfg.cache_pooling > 1.0:
+                n_walk = math.ceil(cfg.cache_samples / cfg.cache_pooling)
+                rows = tc.pooled_rows
+            else:
+                n_walk, rows = cfg.cache_samples, tc.coupled_rows
+            index, prob, cut = rows(sim, problem.action_space, sites, sigmas, n_walk, crn, B)
         else:
             index, prob, cut = np.zeros((S, C, B)), np.zeros((S, C, B)), 0.0
             prob[..., 0] = 1.0

@@ -47,6 +47,7 @@ __all__ = [
     "coupled_rows",
     "estimate_rows",
     "improvement_targets",
+    "pooled_rows",
     "rank_one_update",
     "refresh_values",
     "sparse_expect",
@@ -202,6 +203,69 @@ def coupled_rows(simulator, space: ActionSpace, means, stds, num_samples, seed, 
         return np.stack(cols, axis=1)
     index, prob, cut = zip(*cols)
     return np.stack(index, axis=1), np.stack(prob, axis=1), max(cut)
+
+
+def pooled_rows(simulator, space: ActionSpace, means, stds, num_samples, seed, width=None,
+                *, return_ess=False):  # fmt: skip
+    """Rows ``P̂(s' | s, a ~ N(means[s, c], stds[c]²))`` of ``C`` columns from one shared pool.
+
+    Multiple importance sampling with the balance heuristic (Veach & Guibas 1995): column
+    ``c`` draws ``num_samples`` actions ``x = means[s, c] + stds[c]·ε`` (on the real line;
+    the simulator gets ``wrap(x)``), every one of the ``C·num_samples`` samples of state ``s``
+    is stepped once, and every column's row reweights the whole pool,
+
+        T̂_c[s, s'] = Σ_i w_c(x_i) 1[s'_i = s'] / Σ_i w_c(x_i),
+        w_c(x) = p_c(x) / ((1/C) Σ_c' p_c'(x)),
+
+    ``p_c`` the normal density of column ``c`` (self-normalised, so rows sum to 1; the bias
+    is O(1/n) and the estimate is consistent). Where neighbouring columns overlap — the
+    random walk's sites are ``h`` apart with ``σ ≥ h`` — a row's effective sample size
+    ``(Σw)²/Σw²`` is several times ``num_samples``: the same precision as
+    :func:`coupled_rows` for a fraction of the simulator calls. The columns share every
+    sample, so their differences carry little Monte Carlo noise, and the result is a
+    deterministic function of ``seed`` (an int or ``SeedSequence``).
+
+    Returns
+    -------
+    (S, C, S) float64 for ``means`` of shape (S, C); with ``width``, the padded successor
+    lists ``(index, prob, truncated)`` of :func:`sparse_rows`; with ``return_ess``, also the
+    (S, C) effective sample sizes of the rows, as a second element.
+    """
+    means = np.asarray(means, dtype=float)
+    stds = np.broadcast_to(np.asarray(stds, dtype=float), means.shape[1:])
+    S, C = means.shape
+    n = int(num_samples)
+    rng = np.random.default_rng(seed)
+    rows, ess = np.empty((S, C, S)), np.empty((S, C))
+    step = max(1, (_MAX_CHUNK // 8) // (n * C * C))  # states per chunk: (m, C, C·n) weights
+    for lo in range(0, S, step):
+        m = min(S, lo + step) - lo
+        x = means[lo : lo + m, :, None] + stds[None, :, None] * rng.standard_normal((m, C, n))
+        x = x.reshape(m, 1, C * n)  # the pool of each state
+        st = np.repeat(np.arange(lo, lo + m), C * n)
+        nxt = np.asarray(simulator(st, space.wrap(x.reshape(-1)), rng))
+        if nxt.shape != st.shape or (nxt.size and (nxt.min() < 0 or nxt.max() >= S)):
+            raise ValueError(
+                f"simulator must return one next state in [0, {S}) per sample, shape "
+                f"{st.shape}; got shape {nxt.shape}, range [{nxt.min()}, {nxt.max()}]"
+            )
+        w = x - means[lo : lo + m, :, None]  # (m, C, C·n), then the log densities, in place
+        w /= stds[None, :, None]
+        np.square(w, out=w)
+        w *= -0.5
+        if np.ptp(stds) > 0:
+            w -= np.log(stds)[None, :, None]
+        w -= w.max(axis=1, keepdims=True)
+        np.exp(w, out=w)
+        w /= w.mean(axis=1, keepdims=True)  # balance heuristic
+        if return_ess:
+            ess[lo : lo + m] = w.sum(-1) ** 2 / np.einsum("lci,lci->lc", w, w)
+        base = (np.arange(m)[:, None] * C + np.arange(C)[None, :]) * S  # row (ℓ, c)
+        flat = (base[:, :, None] + nxt.reshape(m, 1, C * n)).reshape(-1)
+        counts = np.bincount(flat, weights=w.reshape(-1), minlength=m * C * S).reshape(m, C, S)
+        rows[lo : lo + m] = counts / counts.sum(-1, keepdims=True)
+    out = rows if width is None else sparse_rows(rows, width)
+    return (out, ess) if return_ess else out
 
 
 def sparse_expect(index, prob, v):

@@ -61,6 +61,7 @@ _NUMBERS = {  # name: (low, high, brackets)
     "staleness_tol": (0.0, math.inf, "[)"),
     "warm_tol": (0.0, math.inf, "[)"),
     "walk_step_size": (0.0, math.inf, "()"),
+    "cache_pooling": (1.0, math.inf, "[)"),
 }
 
 
@@ -187,6 +188,14 @@ class TRPOConfig:
     cache_samples: int = 200
     """Monte Carlo samples per (state, distribution) of the kernel's cached rows: the
     policy's ``T_π`` and the random-walk candidates', drawn with common random numbers."""
+    cache_pooling: float = 3.0
+    """``resolve="warm"`` only: the random-walk candidates' rows share one Monte Carlo pool
+    (:func:`~birl.inference.solvers.trpo_cache.pooled_rows`, multiple importance sampling),
+    each candidate drawing ``⌈cache_samples / cache_pooling⌉`` actions, so a re-solve makes
+    ``cache_pooling`` times fewer simulator calls for its walk. Neighbouring candidates
+    overlap, so each row still has an effective sample size of about ``cache_samples``
+    (``benchmarks/trpo.py`` measures it). ``1``: every candidate draws ``cache_samples`` on
+    its own (:func:`~birl.inference.solvers.trpo_cache.coupled_rows`)."""
     refresh_every: int = 1000
     """Rank-1 value updates between recomputations ``V = (I − γT_π)⁻¹ R`` from scratch."""
     seed: int = 0

@@ -28,10 +28,15 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m birl demo
 
+# test files run on TEST_WORKERS processes (pytest-xdist; a file's tests stay on one worker, so
+# its module fixtures are built once); TEST_WORKERS=0 runs them in this process.
+TEST_WORKERS ?= 2
+XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow" $(XDIST) --durations=15
 	JAX_PLATFORMS=cpu MPLBACKEND=Agg $(BIN)/python -m pytest -q --doctest-modules birl $(SLOW_DOCTESTS)
-	$(BIN)/python -m pytest -q -m slow
+	$(BIN)/python -m pytest -q -m slow $(XDIST) --durations=15
 
 # every notebook through nbconvert; the executed copies go to build/notebooks (the tracked
 # files stay without outputs). QUICK=1: the tiny sizes of the tests (BIRL_NOTEBOOK_QUICK).

@@ -157,7 +157,7 @@ def warm_cache(*, reps=3):
     n_pool = math.ceil(n_alone / pooled_cfg.cache_pooling)
     out = {}
     for name, fn, n in (("alone", coupled_rows, n_alone), ("pooled", pooled_rows, n_pool)):
-        times, errs, ess = [], [], None
+        times, errs, ess = [], [], float(n)
         for seed in range(reps):
             t0 = time.perf_counter()
             rows = fn(world.simulator, space, sites, [sigma] * C, n, seed)
@@ -166,7 +166,7 @@ def warm_cache(*, reps=3):
         if name == "pooled":
             ess = float(np.median(pooled_rows(world.simulator, space, sites, [sigma] * C, n, 0,
                                               return_ess=True)[1]))  # fmt: skip
-        out[name] = (float(np.median(times)), S * C * n, float(np.mean(errs)), ess or float(n))
+        out[name] = (float(np.median(times)), S * C * n, float(np.mean(errs)), ess)
     resolve = {}
     for name, cfg in (("alone", alone_cfg), ("pooled", pooled_cfg)):
         solver = TRPOSolver(world.simulator, config=cfg)

@@ -317,7 +317,8 @@ def test_policy_iteration_on_float32_ties_ends_and_says_whether_it_converged():
     r = np.full(4, 1e6, np.float32)
     out = jax.jit(lambda r: policy_iteration(p, r, full_output=True))(r)
     assert int(out.num_iter) < 40
-    assert bool(out.converged) == (float(out.tol) == pytest.approx(1e-5))  # widened: not
+    # converged exactly when the tolerance was never widened
+    assert bool(out.converged) == (float(out.tol) == pytest.approx(1e-5))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         pol, _, _ = policy_iteration(p, r)

@@ -131,6 +131,17 @@ class HostSolve(NamedTuple):
 
 
 # ---------------------------------------------------------------------------- Monte Carlo
+def _next_states(simulator, states, actions, rng, num_states: int) -> np.ndarray:
+    """``simulator(states, actions, rng)``, checked: one next state in ``[0, S)`` per sample."""
+    nxt = np.asarray(simulator(states, actions, rng))
+    if nxt.shape != states.shape or (nxt.size and (nxt.min() < 0 or nxt.max() >= num_states)):
+        raise ValueError(
+            f"simulator must return one next state in [0, {num_states}) per sample, shape "
+            f"{states.shape}; got shape {nxt.shape}, range [{nxt.min()}, {nxt.max()}]"
+        )
+    return nxt
+
+
 def estimate_rows(simulator, space: ActionSpace, means, std, num_samples, rng) -> np.ndarray:
     """Monte Carlo transition rows of every state under a Gaussian action distribution.
 
@@ -150,12 +161,7 @@ def estimate_rows(simulator, space: ActionSpace, means, std, num_samples, rng) -
         m = min(S, lo + step) - lo
         st = np.repeat(np.arange(lo, lo + m), n)
         actions = space.wrap(np.repeat(means[lo : lo + m], n) + std * rng.standard_normal(m * n))
-        nxt = np.asarray(simulator(st, actions, rng))
-        if nxt.shape != st.shape or (nxt.size and (nxt.min() < 0 or nxt.max() >= S)):
-            raise ValueError(
-                f"simulator must return one next state in [0, {S}) per sample, shape "
-                f"{st.shape}; got shape {nxt.shape}, range [{nxt.min()}, {nxt.max()}]"
-            )
+        nxt = _next_states(simulator, st, actions, rng, S)
         flat = np.repeat(np.arange(m), n) * S + nxt.astype(np.int64)
         rows[lo : lo + m] = np.bincount(flat, minlength=m * S).reshape(m, S) / n
     return rows
@@ -243,12 +249,7 @@ def pooled_rows(simulator, space: ActionSpace, means, stds, num_samples, seed, w
         x = means[lo : lo + m, :, None] + stds[None, :, None] * rng.standard_normal((m, C, n))
         x = x.reshape(m, 1, C * n)  # the pool of each state
         st = np.repeat(np.arange(lo, lo + m), C * n)
-        nxt = np.asarray(simulator(st, space.wrap(x.reshape(-1)), rng))
-        if nxt.shape != st.shape or (nxt.size and (nxt.min() < 0 or nxt.max() >= S)):
-            raise ValueError(
-                f"simulator must return one next state in [0, {S}) per sample, shape "
-                f"{st.shape}; got shape {nxt.shape}, range [{nxt.min()}, {nxt.max()}]"
-            )
+        nxt = _next_states(simulator, st, space.wrap(x.reshape(-1)), rng, S)
         w = x - means[lo : lo + m, :, None]  # (m, C, C·n), then the log densities, in place
         w /= stds[None, :, None]
         np.square(w, out=w)

@@ -89,8 +89,9 @@ def log_likelihood(problem: Problem, demos: Demonstrations, q_values, alpha: flo
     -0.28768...
     """
     states, actions = demos.pairs()
-    logits = alpha * jnp.asarray(q_values)[jnp.asarray(states)]
-    logp = jax.nn.log_softmax(logits, axis=-1)
+    # normalised once per state (S, K), then gathered per pair: the same numbers as
+    # normalising each gathered row, without N·K exponentials and logarithms
+    logp = jax.nn.log_softmax(alpha * jnp.asarray(q_values), axis=-1)[jnp.asarray(states)]
     if problem.is_continuous:
         return jnp.sum(logsumexp(logp + demos.log_emission(problem), axis=-1))
     # jnp, not np: inside a compiled chain (``run_policywalk``) the actions are traced

@@ -208,6 +208,25 @@ def test_run_nuts_compiles_once_per_problem_and_shape():
     assert second.step_size.shape == (2,)
 
 
+def test_run_nuts_continues_exactly_where_it_stopped():
+    """``continue_from``: 30 draws then 20 more are the 50 draws of one run, bit for bit, and
+    the continuation adapts nothing (the step size it reports is the first run's)."""
+    problem = _held_out_mdp()
+    demos = Demonstrations(states=np.array([0, 1, 2, 2]), actions=np.array([1, 1, 0, 0]))
+    kw = dict(rng_key=jax.random.key(5), num_warmup=40, num_chains=2, alpha=2.0)
+    whole = run_nuts(problem, demos, num_samples=50, **kw)
+    first = run_nuts(problem, demos, num_samples=30, **kw)
+    rest = run_nuts(problem, demos, num_samples=20, continue_from=first, **kw)
+    np.testing.assert_array_equal(first.reward, whole.reward[:, :30])
+    np.testing.assert_array_equal(rest.reward, whole.reward[:, 30:])
+    for k in ("num_steps", "accept_prob", "energy"):
+        np.testing.assert_array_equal(rest.sample_stats[k], whole.sample_stats[k][:, 30:])
+    np.testing.assert_array_equal(rest.step_size, first.step_size)
+    with pytest.raises(TypeError, match="continue_from must be a NUTSRun"):
+        run_nuts(problem, demos, num_samples=5, continue_from=first._replace(last_state=None),
+                 **kw)  # fmt: skip
+
+
 def test_nuts_model_runs_under_numpyro_mcmc():
     from numpyro.infer import MCMC, NUTS
 

@@ -139,6 +139,9 @@ class NUTSRun(NamedTuple):
     """Seconds of the compiled chains (warm-up and sampling, all chains)."""
     compile_time: float
     """Seconds spent tracing and compiling (0 when the compiled chain came from the cache)."""
+    last_state: Any = None
+    """The chains' last NUTS states (numpyro ``HMCState``, stacked over chains): pass the run
+    as ``run_nuts(..., continue_from=run)`` to draw more from where it stopped."""
 
     @property
     def reward(self) -> np.ndarray:
@@ -266,6 +269,56 @@ def build_nuts(
     return _nuts_binder(problem, kwargs, settings, traced, key)(traced)
 
 
+def _sample(alg: NUTSAlgorithm, state, num_samples: int):
+    """``num_samples`` transitions from ``state``, each with the state's own key (numpyro's
+    ``sample_kernel`` exactly): draws, stats, the adapted step size and mass, the last state."""
+
+    def step(s, _):
+        s, info = alg.step(s.rng_key, s)
+        stats = (info.diverging, info.num_steps, info.accept_prob, info.energy)
+        return s, (alg.constrain(s), stats)
+
+    last, (draws, stats) = lax.scan(step, state, None, length=num_samples)
+    adapt = last.adapt_state
+    return draws, stats, adapt.step_size, adapt.inverse_mass_matrix, last
+
+
+def _compiled_continuation(problem, model_kwargs, settings, traced, states):
+    """``(chains, compile_time)``: the compiled ``chains(states, demos)`` that draws
+    ``settings[1]`` more transitions from each chain's state (cached as
+    :func:`_compiled_chains`)."""
+    key = repr(
+        (
+            "continue",
+            _fingerprint(problem),
+            [(np.shape(x), str(x.dtype)) for x in jax.tree.leaves(traced)],
+            tuple(sorted((k, _model_key(v)) for k, v in model_kwargs.items())),
+            settings,
+            [(np.shape(x), str(x.dtype)) for x in jax.tree.leaves(states)],
+        )
+    )
+    if key in _CACHE:
+        _CACHE.move_to_end(key)
+        return _CACHE[key], 0.0
+    start = time.perf_counter()
+    # no warm-up: nothing adapts whatever the state's iteration count
+    settings = (0, *settings[1:])
+    bind = _nuts_binder(problem, model_kwargs, settings, traced, jax.random.key(0))
+
+    def chains(states, demos):
+        alg = bind(demos)
+        # numpyro's sample kernel reads settings its init kernel records when traced (tree
+        # depth, warm-up length); the init's own result is unused, so it is compiled away
+        alg.init(jax.random.key(0))
+        return lax.map(lambda st: _sample(alg, st, settings[1]), states)
+
+    compiled = jax.jit(chains).lower(states, traced).compile()
+    _CACHE[key] = compiled
+    while len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return _CACHE[key], time.perf_counter() - start
+
+
 def _compiled_chains(problem, model_kwargs, settings, traced, keys):
     """``(chains, compile_time)``: the compiled program ``chains(keys, demos)`` for a problem,
     model, NUTS settings and number of chains (cached), and the seconds it took to build it."""
@@ -291,15 +344,7 @@ def _compiled_chains(problem, model_kwargs, settings, traced, keys):
         alg = bind(demos)
         state = alg.init(key)
         state = lax.fori_loop(0, num_warmup, lambda i, s: alg.step(s.rng_key, s)[0], state)
-
-        def step(s, _):
-            s, info = alg.step(s.rng_key, s)
-            stats = (info.diverging, info.num_steps, info.accept_prob, info.energy)
-            return s, (alg.constrain(s), stats)
-
-        last, (draws, stats) = lax.scan(step, state, None, length=num_samples)
-        adapt = last.adapt_state
-        return draws, stats, adapt.step_size, adapt.inverse_mass_matrix
+        return _sample(alg, state, num_samples)
 
     def chains(keys, demos):
         return lax.map(lambda k: one_chain(k, demos), keys)
@@ -329,6 +374,7 @@ def run_nuts(
     dense_mass: bool = False,
     solver: str = "iterative",
     init_radius: float = 2.0,
+    continue_from: NUTSRun | None = None,
 ) -> NUTSRun:
     """NUTS on the BIRL posterior (numpyro's NUTS kernel), compiled end to end.
 
@@ -360,6 +406,12 @@ def run_nuts(
         NUTS settings.
     solver : {"iterative", "lu"}
         :func:`differentiable_q`'s solver.
+    continue_from : NUTSRun, optional
+        A run of the same problem, demonstrations and settings: its chains go on from their
+        last states (``last_state``) for ``num_samples`` more draws, with the step size and
+        mass matrix they adapted (no warm-up: ``num_warmup``, ``rng_key``, ``num_chains`` and
+        ``init_radius`` are not used). The draws are exactly those a single run of the summed
+        length would have made after the first run's.
 
     Returns
     -------
@@ -422,10 +474,17 @@ def run_nuts(
     key = rng_key
     if not jax.dtypes.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
         key = jax.random.wrap_key_data(jnp.asarray(key, jnp.uint32))
-    keys = jax.random.split(key, int(num_chains))
-    chains, compile_time = _compiled_chains(problem, model_kwargs, settings, traced, keys)
+    if continue_from is None:
+        keys = jax.random.split(key, int(num_chains))
+        chains, compile_time = _compiled_chains(problem, model_kwargs, settings, traced, keys)
+        args = keys
+    else:
+        if not isinstance(continue_from, NUTSRun) or continue_from.last_state is None:
+            raise TypeError("continue_from must be a NUTSRun returned by run_nuts")
+        args = continue_from.last_state
+        chains, compile_time = _compiled_continuation(problem, model_kwargs, settings, traced, args)
     start = time.perf_counter()
-    draws, stats, step_size, inv_mass = jax.block_until_ready(chains(keys, traced))
+    draws, stats, step_size, inv_mass, last = jax.block_until_ready(chains(args, traced))
     sampling_time = time.perf_counter() - start
     diverging, num_steps, accept_prob, energy = (np.asarray(x) for x in stats)
     sample_stats = {
@@ -442,4 +501,5 @@ def run_nuts(
         inverse_mass_matrix=np.asarray(inv_mass),
         sampling_time=sampling_time,
         compile_time=compile_time,
+        last_state=last,
     )

@@ -334,6 +334,10 @@ def experiment(
     warmup: int = _driving("N", "warm-up iterations per chain (default 500)", min=0),
     samples: int = _driving("N", "first round's iterations per chain (default 1000)", min=4),
     max_samples: int = _driving("N", "cap on the iterations per chain (4 × --samples)", min=4),
+    sampler: str = _driving(
+        "NAME", "BIRL's sampler: policywalk (default) or nuts (4 × (300 + 400) NUTS iterations)"
+    ),
+    prior: str = _driving("NAME", "BIRL's reward prior: uniform (default) or gp"),
 ):
     """Run a sweep of settings × methods × trials; each trial is saved as it finishes.
 
@@ -347,7 +351,7 @@ def experiment(
     from birl.experiments.domains import get_domain
 
     driving = dict(data=data, folds=folds, num_warmup=warmup, num_samples=samples,
-                   max_samples=max_samples)  # fmt: skip
+                   max_samples=max_samples, sampler=sampler, prior=prior)  # fmt: skip
     try:
         spec = get_domain(domain)
         parse_settings(spec.settings if settings is None else settings, domain)
@@ -372,6 +376,8 @@ def experiment(
         max_samples="--max-samples",
         folds="--folds",
         trials="--trials",
+        sampler="--sampler",
+        prior="--prior",
     ):
         domain_config = None
         if spec.grouped:

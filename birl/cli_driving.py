@@ -177,6 +177,42 @@ def _print_carfollowing(result, out: Path) -> None:
     print(f"metrics.csv, summary.csv, figures and index.html written to {out}")
 
 
+_SAMPLER_HELP = (
+    "nuts (default): NUTS on the continuous posterior, one run of --nuts-warmup + "
+    "--nuts-samples per chain, judged on the centred reward; policywalk: adapted PolicyWalk "
+    "extended until converged (--warmup, --samples, --max-samples)"
+)
+
+
+def _sampler_options(sampler: str, prior: str, nuts_warmup: int, nuts_samples: int) -> dict:
+    """The ``DrivingBIRLConfig`` fields of the ``--sampler``/``--prior``/``--nuts-*`` options."""
+    if sampler not in ("policywalk", "nuts"):
+        raise UsageError(f"--sampler must be 'policywalk' or 'nuts'; got {sampler!r}")
+    if prior not in ("uniform", "gp"):
+        raise UsageError(f"--prior must be 'uniform' or 'gp'; got {prior!r}")
+    return dict(sampler=sampler, prior=prior, nuts_warmup=nuts_warmup, nuts_samples=nuts_samples)
+
+
+def _sampler_flags():
+    """Typer options shared by ``carfollowing fit`` and ``crossvalidate``.
+
+    Their defaults, NUTS under the GP prior, are the chains that converge on the shipped
+    pairs (PolicyWalk's single-coordinate moves on 120 states do not within 16,000
+    iterations per chain; under the uniform prior NUTS's chains split between two modes of
+    equal likelihood). See ``reports/carfollowing/README.md``."""
+    return dict(
+        sampler=typer.Option("nuts", metavar="NAME", help=_SAMPLER_HELP),
+        prior=typer.Option(
+            "gp", metavar="NAME", help="reward prior: gp (over the bins) or uniform (box ±1)"
+        ),
+        nuts_warmup=typer.Option(300, min=0, metavar="N", help="NUTS warm-up per chain"),
+        nuts_samples=typer.Option(400, min=4, metavar="N", help="NUTS draws per chain"),
+    )
+
+
+_SF = _sampler_flags()
+
+
 @cf_app.command("fit")
 def carfollowing_fit(
     train: Path = typer.Option(
@@ -214,6 +250,10 @@ def carfollowing_fit(
     idm_starts: int = typer.Option(
         6, min=1, metavar="N", help="starts of IDM's trajectory least squares"
     ),
+    sampler: str = _SF["sampler"],
+    prior: str = _SF["prior"],
+    nuts_warmup: int = _SF["nuts_warmup"],
+    nuts_samples: int = _SF["nuts_samples"],
     progress: bool = typer.Option(True, help="show a progress bar while sampling"),
 ):
     """Fit BIRL, IDM and behaviour cloning on training pairs; score them on test pairs.
@@ -242,6 +282,7 @@ def carfollowing_fit(
             num_chains=chains,
             thinning=thinning_for(samples),
             progress=progress,
+            **_sampler_options(sampler, prior, nuts_warmup, nuts_samples),
         )
         result = run_carfollowing(
             out,
@@ -291,6 +332,13 @@ def carfollowing_crossvalidate(
     samples: int = typer.Option(4000, min=4, metavar="N", help="first-round iterations per chain"),
     max_samples: int = typer.Option(16000, min=4, metavar="N", help="cap on iterations per chain"),
     warmup: int = typer.Option(1000, min=0, metavar="N", help="warm-up iterations per chain"),
+    sampler: str = _SF["sampler"],
+    prior: str = _SF["prior"],
+    nuts_warmup: int = _SF["nuts_warmup"],
+    nuts_samples: int = _SF["nuts_samples"],
+    workers: int = typer.Option(
+        1, min=1, metavar="N", help="folds fitted at once (processes; results do not change)"
+    ),
     progress: bool = typer.Option(True, help="show a progress bar while sampling"),
 ):
     """K-fold cross-validation over pairs: each pair scored by a fit that never saw it."""
@@ -300,9 +348,12 @@ def carfollowing_crossvalidate(
     _check_pairs_option(pairs, "--pairs")
     _check_output_folder(out)
     with _flags(num_samples="--samples", max_samples="--max-samples", num_warmup="--warmup"):
+        chosen = _sampler_options(sampler, prior, nuts_warmup, nuts_samples)
         birl = DrivingBIRLConfig(num_warmup=warmup, num_samples=samples, max_samples=max_samples,
-                                 thinning=thinning_for(samples), progress=progress)  # fmt: skip
-        result = crossvalidate_carfollowing(out, pairs=pairs, folds=folds, seed=seed, birl=birl)
+                                 thinning=thinning_for(samples), progress=progress,
+                                 **chosen)  # fmt: skip
+        result = crossvalidate_carfollowing(out, pairs=pairs, folds=folds, seed=seed, birl=birl,
+                                            workers=workers)  # fmt: skip
     cols = ["method", "mean_rmse_gap_m", "median_rmse_gap_m", "mean_rmse_speed_mps",
             "collisions", "closer_than_idm", "wilcoxon_p_gap_vs_idm"]  # fmt: skip
     print(result.summary[cols].to_string(index=False, float_format=lambda x: f"{x:.3g}"))

@@ -232,8 +232,9 @@ def test_table61_report(browser, tmp_path):
 @pytest.mark.slow
 def test_carfollowing_report(browser, tmp_path):
     out = tmp_path / "cf"
-    _cli("carfollowing", "fit", "--samples", "200", "--max-samples", "200", "--warmup", "100",
-         "--idm-starts", "1", "--no-progress", "--out", str(out))  # fmt: skip
+    _cli("carfollowing", "fit", "--sampler", "policywalk", "--samples", "200",
+         "--max-samples", "200", "--warmup", "100", "--idm-starts", "1", "--no-progress",
+         "--out", str(out))  # fmt: skip
     check_report(open_report(browser, out / "index.html"), banner=True)
 
 

@@ -390,7 +390,8 @@ def cli_fit(tmp_path_factory):
     df.loc[df["pair_id"].isin(ids[3:])].to_csv(test, index=False)
     argv = ["carfollowing", "fit", "--train", str(train), "--test", str(test), "--out",
             str(d / "fit"), "--samples", "40", "--max-samples", "40", "--warmup", "20",
-            "--idm-starts", "1", "--seed", "3", "--no-progress"]  # fmt: skip
+            "--idm-starts", "1", "--seed", "3", "--sampler", "policywalk", "--prior", "uniform",
+            "--no-progress"]  # fmt: skip
     main(argv)  # the chains' NotConvergedWarning is printed as one "warning:" line
     return d, train, test
 
@@ -487,6 +488,11 @@ def test_crossvalidation_scores_every_pair_once(tmp_path):
         train_ids = json.loads((tmp_path / f"fold-{k}" / "fit.json").read_text())["train_ids"]
         assert not set(train_ids) & set(m.loc[m["fold"] == k, "segment_id"])
     assert (tmp_path / "summary.csv").is_file() and "2-fold" in res.notes
+    # two folds at once in spawned processes: the same files
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):
+        crossvalidate_carfollowing(tmp_path / "w2", pairs=df, folds=2, birl=birl, idm_starts=1,
+                                   idm_max_nfev=5, workers=2)  # fmt: skip
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "w2" / "metrics.csv"), m)
 
 
 def test_driving_birl_config_checks():
@@ -501,3 +507,89 @@ def test_driving_birl_config_checks():
     with pytest.raises(ValueError, match="max_samples"):
         DrivingBIRLConfig(num_samples=400, max_samples=200)
     assert [thinning_for(n) for n in (1000, 30, 10, 7)] == [10, 6, 2, 1]
+    with pytest.raises(ValueError, match="sampler must be 'policywalk' or 'nuts'; got 'hmc'"):
+        DrivingBIRLConfig(sampler="hmc")
+    with pytest.raises(ValueError, match="nuts_samples must be an integer >= 4; got 2"):
+        DrivingBIRLConfig(sampler="nuts", nuts_samples=2)
+    with pytest.raises(ValueError, match=r"target_accept_prob must be in \(0, 1\); got 1.0"):
+        DrivingBIRLConfig(sampler="nuts", target_accept_prob=1.0)
+
+
+def test_the_policies_do_not_see_the_rewards_constant():
+    """What justifies judging NUTS on the centred reward: ``Q*(R + c) = Q*(R) + c/(1 − γ)``,
+    so the optimal candidate and the Boltzmann action of ``R + c`` are those of ``R``."""
+    from birl.experiments.driving import policy_actions
+
+    rng = np.random.default_rng(0)
+    t = rng.dirichlet(np.ones(5), size=(5, 3))
+    r, means = rng.uniform(-1, 1, 5), np.array([-1.0, 0.0, 1.0])
+    q, pol, act = policy_actions(t, 0.9, r, means, 10.0)
+    q2, pol2, act2 = policy_actions(t, 0.9, r + 3.0, means, 10.0)
+    np.testing.assert_allclose(q2, q + 3.0 / (1 - 0.9), atol=1e-9)
+    np.testing.assert_array_equal(pol2, pol)
+    np.testing.assert_allclose(act2, act, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_fit_birl_by_nuts_is_judged_on_the_centred_reward():
+    """``sampler="nuts"``: NUTS draws, a verdict on ``R − mean_s R`` (the raw R-hat kept
+    beside it), the same draws for the same key, a warning when the thresholds are missed."""
+    import dataclasses
+
+    import jax
+
+    from birl.domains.carfollowing import (
+        build_carfollowing_model,
+        fit_binning,
+        load_segments,
+        segment_demonstrations,
+    )
+    from birl.experiments.driving import DrivingBIRLConfig, fit_birl
+    from birl.inference.convergence import summarise_convergence
+
+    seg = load_segments(few_pairs(4, seconds=15.0), min_segment_s=5.0)
+    config = dataclasses.replace(CarFollowingConfig(min_segment_s=5.0), binning=fit_binning(seg))
+    problem, _ = build_carfollowing_model(seg, config=config, rng=np.random.default_rng(0))
+    demos = segment_demonstrations(seg, config)
+    cfg = DrivingBIRLConfig(sampler="nuts", prior="gp", nuts_warmup=30, nuts_samples=20,
+                            nuts_max_samples=40, max_tree_depth=4, predictive_draws=5,
+                            progress=False)  # fmt: skip
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):  # 40 draws cannot give ESS 400
+        fit = fit_birl(problem, demos, jax.random.key(1), config=cfg)
+    c = fit.convergence
+    # not converged after 20 draws: extended once, to the cap of 40
+    assert fit.draws.shape == (4, 40, problem.num_states)
+    assert c["sampler"] == "nuts" and c["num_samples"] == 40 and not c["converged"]
+    assert "stopped by the cap nuts_max_samples=40" in c["detail"]
+    centred = fit.draws - fit.draws.mean(-1, keepdims=True)
+    s = summarise_convergence(centred, rhat_max=1.05, ess_min=400)
+    assert c["rhat_max"] == pytest.approx(s.rhat_max) and c["ess_bulk_min"] == s.ess_bulk_min
+    raw = summarise_convergence(fit.draws, rhat_max=1.05, ess_min=400)
+    assert c["rhat_max_raw"] == pytest.approx(raw.rhat_max)
+    assert fit.sample_stats["num_steps"].shape == (4, 40)
+    assert fit.solver_calls == int(fit.sample_stats["num_steps"].sum())
+    assert 0.0 < fit.acceptance_rate <= 1.0
+    assert fit.predictive_action.shape == (problem.num_states,)
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):
+        again = fit_birl(problem, demos, jax.random.key(1), config=cfg)
+    np.testing.assert_array_equal(again.draws, fit.draws)
+    # the extension goes on from where the first round stopped: its first 20 draws are the
+    # fit that was not extended
+    short = dataclasses.replace(cfg, nuts_max_samples=20)
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):
+        first = fit_birl(problem, demos, jax.random.key(1), config=short)
+    np.testing.assert_array_equal(first.draws, fit.draws[:, :20])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--sampler", "hmc"], "--sampler must be 'policywalk' or 'nuts'; got 'hmc'"),
+    (["--prior", "laplace"], "--prior must be 'uniform' or 'gp'; got 'laplace'"),
+])  # fmt: skip
+def test_carfollowing_sampler_options_are_checked(args, message, tmp_path, capsys):
+    from birl.cli import main
+
+    for command in (["fit"], ["crossvalidate"]):
+        with pytest.raises(SystemExit) as e:
+            main(["carfollowing", *command, *args, "--out", str(tmp_path / "o")])
+        assert e.value.code == 2
+        assert message in capsys.readouterr().err

@@ -151,6 +151,20 @@ def test_cli_usage_errors_of_the_driving_options(tmp_path, capsys):
     code, _, err = run(["experiment", "merge", "--trials", "1", "--out", str(tmp_path / "f")],
                        capsys)  # fmt: skip
     assert code == 2 and "--folds must be an integer >= 2" in err
+    code, _, err = run(["experiment", "carfollowing", "--sampler", "hmc", "--out",
+                        str(tmp_path / "g")], capsys)  # fmt: skip
+    assert code == 2 and "--sampler must be 'policywalk' or 'nuts'; got 'hmc'" in err
+    code, _, err = run(["experiment", "objectworld", "--prior", "gp", "--out",
+                        str(tmp_path / "h")], capsys)  # fmt: skip
+    assert code == 2 and "--prior: only for carfollowing and merge" in err
+
+
+def test_trial_config_passes_the_sampler_and_prior():
+    from birl.experiments.driving_trials import trial_config
+
+    cfg = trial_config("carfollowing", sampler="nuts", prior="gp", num_samples=100)
+    assert (cfg.birl.sampler, cfg.birl.prior, cfg.birl.num_samples) == ("nuts", "gp", 100)
+    assert trial_config("merge").birl.sampler == "policywalk"
 
 
 def test_cli_driving_sweep_with_failing_folds_exits_1(tmp_path, capsys):

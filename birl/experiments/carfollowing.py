@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from birl._validate import check_int
 from birl.domains.carfollowing import (
     CarFollowingConfig,
     build_carfollowing_model,
@@ -522,14 +523,22 @@ def evaluate_carfollowing(fit_dir, pairs, out_dir, *, figure_pairs: int = 4) -> 
     )
 
 
+def _run_fold(job: dict) -> CarFollowingResult:
+    """One cross-validation fold in a worker process (:func:`crossvalidate_carfollowing`)."""
+    return run_carfollowing(**job)
+
+
 def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int = 0,
                                config: CarFollowingConfig | None = None,
                                birl: DrivingBIRLConfig | None = None, idm_starts: int = 6,
-                               idm_max_nfev: int = 60) -> CarFollowingResult:  # fmt: skip
+                               idm_max_nfev: int = 60,
+                               workers: int = 1) -> CarFollowingResult:  # fmt: skip
     """K-fold cross-validation over pairs: every pair is scored once, by a fit that never saw it.
 
     The pair ids are cut into ``folds`` groups by a seeded permutation; fold ``k`` trains on
     the others (:func:`run_carfollowing` into ``out_dir/fold-k``) and scores group ``k``.
+    ``workers > 1`` fits that many folds at once in spawned processes; every fold is seeded
+    on its own (``seed + k``), so the results do not depend on ``workers``.
     ``out_dir/metrics.csv`` pools the folds' test metrics (a ``fold`` column added) and
     ``out_dir/summary.csv`` summarises them over all pairs (:func:`summarise_metrics`).
     """
@@ -541,15 +550,39 @@ def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int
     groups = np.array_split(perm, int(folds))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    results, tables = [], []
+    workers = check_int("workers", workers)
+    jobs = []
     for k, g in enumerate(groups):
         test_ids = {ids[i] for i in g}
-        res = run_carfollowing(out / f"fold-{k}", train=df.loc[~df["pair_id"].isin(test_ids)],
-                               test=df.loc[df["pair_id"].isin(test_ids)], seed=seed + k,
-                               config=config, birl=birl, idm_starts=idm_starts,
-                               idm_max_nfev=idm_max_nfev)  # fmt: skip
-        results.append(res)
-        tables.append(res.metrics.assign(fold=k))
+        jobs.append(dict(out_dir=out / f"fold-{k}", train=df.loc[~df["pair_id"].isin(test_ids)],
+                         test=df.loc[df["pair_id"].isin(test_ids)], seed=seed + k,
+                         config=config, birl=birl, idm_starts=idm_starts,
+                         idm_max_nfev=idm_max_nfev))  # fmt: skip
+    if workers == 1 or len(jobs) == 1:
+        results = [run_carfollowing(**job) for job in jobs]
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        # spawn, not fork: JAX's and XLA's threads do not survive a fork
+        spawn = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=spawn) as pool:
+            futures = [pool.submit(_run_fold, job) for job in jobs]
+            results = [f.result() for f in futures]
+        from birl.inference.converge import NotConvergedWarning
+
+        for k, res in enumerate(results):  # a worker's warnings do not reach this process
+            c = res.fit.birl.convergence or {}
+            if not c.get("converged", False):
+                warnings.warn(
+                    f"fold {k}: BIRL chains NOT CONVERGED: worst R-hat "
+                    f"{c.get('rhat_max', np.nan):.3f}, minimum bulk ESS "
+                    f"{c.get('ess_bulk_min', np.nan):.0f}; the fold's BIRL figures are not a "
+                    "converged posterior",
+                    NotConvergedWarning,
+                    stacklevel=2,
+                )
+    tables = [res.metrics.assign(fold=k) for k, res in enumerate(results)]
     metrics = pd.concat(tables, ignore_index=True)
     summary = summarise_metrics(metrics)
     metrics.to_csv(out / "metrics.csv", index=False)

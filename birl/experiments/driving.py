@@ -4,8 +4,10 @@ Shared by the car-following (:mod:`birl.experiments.carfollowing`) and merge
 (:mod:`birl.experiments.highway`) drivers: :func:`fit_birl` runs PolicyWalk with the exact
 solver through :func:`birl.experiments.run_until_converged` (≥ 4 chains from over-dispersed
 starts, extended until every state's rank-normalised R-hat ≤ ``rhat_max`` and bulk ESS ≥
-``ess_min`` or a cap), then solves the MDP for the posterior-mean reward ``R̄`` and for each of
-a thinned set of posterior draws, giving three action maps (:data:`BIRL_METHODS`):
+``ess_min`` or a cap), or NUTS (``sampler="nuts"``: :func:`birl.inference.run_nuts`, one
+fixed-length run judged on the centred reward), then solves the MDP for the posterior-mean
+reward ``R̄`` and for each of a thinned set of posterior draws, giving three action maps
+(:data:`BIRL_METHODS`):
 
 * ``"boltzmann"``: ``Σ_k softmax_k(αQ*(s, ·; R̄)) μ_k``, the mean of the learned policy's
   candidate distribution at the posterior mean;
@@ -54,11 +56,12 @@ BIRL_METHODS = {
 class DrivingBIRLConfig(BIRLConfig):
     """The package's :class:`~birl.experiments.BIRLConfig` with a driving fit's defaults.
 
-    One configuration class for BIRL: a driving fit (ExactSolver; uniform or GP prior) always
-    runs until converged (:func:`birl.inference.run_until_converged`, rounds doubling from
-    ``num_samples`` to ``max_samples``) with the adapted step, the redraw and the shift moves
-    by default; it adds the exact solver's switch budget, the number of draws the posterior
-    predictive policy averages over and the progress bar. ``solver``, ``transition`` and
+    One configuration class for BIRL: a driving fit (ExactSolver; uniform or GP prior) by
+    PolicyWalk runs until converged (:func:`birl.inference.run_until_converged`, rounds
+    doubling from ``num_samples`` to ``max_samples``) with the adapted step, the redraw and
+    the shift moves by default; ``sampler="nuts"`` runs NUTS instead (the ``nuts_*`` fields).
+    It adds the exact solver's switch budget, the number of draws the posterior predictive
+    policy averages over and the progress bar. ``solver``, ``transition`` and
     ``converge`` must keep their values (``"exact"``, ``"exact"``, ``True``).
     """
 
@@ -88,6 +91,31 @@ class DrivingBIRLConfig(BIRLConfig):
     to policy iteration."""
     predictive_draws: int = 100
     """Posterior draws (evenly spaced over all chains) the predictive policy averages; 0: none."""
+    sampler: str = "policywalk"
+    """``"policywalk"``: the adapted PolicyWalk run until converged (the fields above);
+    ``"nuts"``: numpyro's NUTS on the continuous posterior (:func:`birl.inference.run_nuts`,
+    the implicit derivative of ``Q*``): ``num_chains`` chains from over-dispersed starts,
+    ``nuts_warmup`` warm-up and ``nuts_samples`` draws per chain, then extended from where
+    they stopped (doubling the draws, the adapted step and mass kept) until converged or
+    ``nuts_max_samples`` (the fields ``num_warmup`` … ``max_samples`` and the lattice
+    settings are PolicyWalk's). Its convergence is judged on the **centred** reward
+    ``R − mean_s R``:
+    ``Q*(R + c) = Q*(R) + c/(1 − γ)``, so the likelihood, and every policy a fit drives, does
+    not depend on the constant ``c``, which only the prior pins; NUTS explores that direction
+    slowly under a GP prior (its raw R-hat stays large) while everything the data identify
+    has mixed. The raw worst R-hat is kept in ``convergence["rhat_max_raw"]``."""
+    nuts_warmup: int = 300
+    """NUTS warm-up iterations per chain (step size and diagonal mass adapted)."""
+    nuts_samples: int = 400
+    """NUTS draws per chain of the first round."""
+    nuts_max_samples: int = 1600
+    """Cap on the NUTS draws per chain (rounds double until it)."""
+    max_tree_depth: int = 7
+    """NUTS's tree depth cap (at most 2⁷ − 1 leapfrog steps a draw)."""
+    target_accept_prob: float = 0.8
+    """NUTS's dual-averaging target."""
+    dense_mass: bool = False
+    """NUTS adapts a dense (``True``) or a diagonal mass matrix in warm-up."""
     progress: bool = True
     """A progress bar on stderr while the chains run."""
 
@@ -114,6 +142,21 @@ class DrivingBIRLConfig(BIRLConfig):
         if self.prior not in ("uniform", "gp"):
             raise ValueError(f"prior must be 'uniform' or 'gp'; got {self.prior!r}")
         check_int("predictive_draws", self.predictive_draws, 0)
+        if self.sampler not in ("policywalk", "nuts"):
+            raise ValueError(f"sampler must be 'policywalk' or 'nuts'; got {self.sampler!r}")
+        check_int("nuts_warmup", self.nuts_warmup, 0)
+        check_int("nuts_samples", self.nuts_samples, 4)
+        check_int("nuts_max_samples", self.nuts_max_samples, 4)
+        if self.nuts_max_samples < self.nuts_samples:
+            raise ValueError(
+                f"nuts_max_samples ({self.nuts_max_samples}) must be >= nuts_samples "
+                f"({self.nuts_samples})"
+            )
+        check_int("max_tree_depth", self.max_tree_depth, 1)
+        if not 0.0 < self.target_accept_prob < 1.0:
+            raise ValueError(
+                f"target_accept_prob must be in (0, 1); got {self.target_accept_prob!r}"
+            )
         super().__post_init__()
 
 
@@ -228,7 +271,9 @@ def fit_birl(
     config: DrivingBIRLConfig | None = None,
     label: str = "BIRL chains",
 ) -> BIRLFit:
-    """BIRL by PolicyWalk with the exact solver, run until converged; deterministic per key.
+    """BIRL by PolicyWalk with the exact solver run until converged, or by NUTS
+    (``config.sampler="nuts"``, one fixed-length run judged on the centred reward, see
+    :class:`DrivingBIRLConfig`); deterministic per key.
 
     Parameters
     ----------
@@ -247,7 +292,7 @@ def fit_birl(
         Draws (chain, draw, S), ``R̄`` and its std, ``Q*(·, ·; R̄)`` (S, K), the optimal
         candidates, the action maps (:meth:`BIRLFit.actions`), the convergence verdict. A
         :class:`~birl.experiments.NotConvergedWarning` names the worst R-hat and ESS when the
-        cap stopped the chains.
+        cap stopped the chains (NUTS: when its run did not reach the thresholds).
     """
     import jax
 
@@ -268,6 +313,9 @@ def fit_birl(
             np.asarray(problem.features), r_max=config.r_max, min_jitter=config.step_size**2
         )
         model_problem = problem.replace(info={})
+    if config.sampler == "nuts":
+        return _finish(problem, config, *_fit_nuts(model_problem, demos, rng_key, config,
+                                                   label, prior_kwargs.get("gp")))  # fmt: skip
     bar = _Progress(config, label)
     t0 = time.perf_counter()
     try:
@@ -317,6 +365,84 @@ def fit_birl(
             NotConvergedWarning,
             stacklevel=2,
         )
+    stats = {k: np.asarray(v) for k, v in out.run.sample_stats.items()}
+    accept = float(np.mean(out.run.acceptance_rate))
+    return _finish(problem, config, draws, stats, wall, convergence, accept,
+                   int(np.sum(out.run.num_solver_calls)))  # fmt: skip
+
+
+def _fit_nuts(problem: Problem, demos: Demonstrations, rng_key, config: DrivingBIRLConfig,
+              label: str, gp):  # fmt: skip
+    """NUTS for :func:`fit_birl` (``sampler="nuts"``): draws, stats, wall, convergence, …"""
+    from birl.inference.converge import NotConvergedWarning
+    from birl.inference.convergence import summarise_convergence
+    from birl.inference.nuts import run_nuts
+
+    if config.progress:
+        print(f"{label}: NUTS, {config.num_chains} chains × ({config.nuts_warmup} warm-up + "
+              f"{config.nuts_samples}) iterations, tree depth <= {config.max_tree_depth} ...",
+              file=sys.stderr, flush=True)  # fmt: skip
+    t0 = time.perf_counter()
+    common = dict(prior=config.prior, r_max=config.r_max, alpha=config.alpha, gp=gp,
+                  max_tree_depth=config.max_tree_depth, dense_mass=config.dense_mass,
+                  target_accept_prob=config.target_accept_prob, num_chains=config.num_chains,
+                  num_warmup=config.nuts_warmup)  # fmt: skip
+    run = run_nuts(problem, demos, rng_key=rng_key, num_samples=config.nuts_samples, **common)
+    parts = [run]
+    while True:
+        draws = np.concatenate([np.asarray(r.reward, dtype=np.float64) for r in parts], axis=1)
+        centred = draws - draws.mean(-1, keepdims=True)
+        s = summarise_convergence(centred, rhat_max=config.rhat_max, ess_min=config.ess_min)
+        done = draws.shape[1]
+        more = min(done, config.nuts_max_samples - done)
+        if s.converged or more <= 0:
+            break
+        if config.progress:
+            print(f"{label}: NUTS after {done} draws per chain: {s.message()} (centred "
+                  f"reward); {more} more ...", file=sys.stderr, flush=True)  # fmt: skip
+        run = run_nuts(problem, demos, rng_key=rng_key, num_samples=more, continue_from=run,
+                       **common)  # fmt: skip
+        parts.append(run)
+    wall = time.perf_counter() - t0
+    raw = summarise_convergence(draws, rhat_max=config.rhat_max, ess_min=config.ess_min)
+    stats = {
+        k: np.concatenate([np.asarray(r.sample_stats[k]) for r in parts], axis=1)
+        for k in run.sample_stats
+    }
+    divergences = int(np.sum(stats["diverging"]))
+    stopped = (
+        "convergence" if s.converged else f"the cap nuts_max_samples={config.nuts_max_samples}"
+    )
+    detail = (
+        f"NUTS: {config.num_chains} chains × {done} draws after {config.nuts_warmup} warm-up "
+        f"(stopped by {stopped}), tree depth <= {config.max_tree_depth}, "
+        f"{np.mean(stats['num_steps']):.0f} leapfrog steps a draw, {divergences} divergences; "
+        f"convergence judged on the centred reward R - mean_s R (raw worst R-hat "
+        f"{raw.rhat_max:.3f}, along the constant that the likelihood does not see)"
+    )
+    convergence = dict(converged=bool(s.converged), rhat_max=float(s.rhat_max),
+                       ess_bulk_min=float(s.ess_bulk_min), rhat_threshold=float(s.rhat_threshold),
+                       ess_threshold=float(s.ess_threshold), num_samples=int(done),
+                       num_chains=int(config.num_chains), detail=detail, sampler="nuts",
+                       rhat_max_raw=float(raw.rhat_max), ess_bulk_min_raw=float(raw.ess_bulk_min),
+                       divergences=divergences)  # fmt: skip
+    if config.progress:
+        print(f"{label}: NUTS {s.message()} (centred reward), {wall:.0f} s", file=sys.stderr)
+    if not s.converged:
+        warnings.warn(
+            f"{label}: NUTS posterior {s.message()} (centred reward) after {done} draws per "
+            f"chain (nuts_max_samples={config.nuts_max_samples}); the BIRL figures are not a "
+            "converged posterior",
+            NotConvergedWarning,
+            stacklevel=3,
+        )
+    return (draws, stats, wall, convergence, float(np.mean(stats["accept_prob"])),
+            int(np.sum(stats["num_steps"])))  # fmt: skip
+
+
+def _finish(problem: Problem, config: DrivingBIRLConfig, draws, stats, wall, convergence,
+            acceptance_rate, solver_calls) -> BIRLFit:  # fmt: skip
+    """The policies a posterior's draws imply (:func:`fit_birl`'s last part)."""
     t = np.asarray(problem.transition, float)
     means = np.asarray(problem.means, dtype=float)
     flat = draws.reshape(-1, draws.shape[-1])
@@ -334,8 +460,6 @@ def fit_birl(
         )
     return BIRLFit(draws=draws, reward_mean=mean, reward_std=flat.std(0), q=q, policy=policy,
                    action=means[policy], boltzmann_action=boltzmann,
-                   sample_stats={k: np.asarray(v) for k, v in out.run.sample_stats.items()},
-                   wall_s=wall, alpha=config.alpha, predictive_action=predictive,
-                   convergence=convergence,
-                   acceptance_rate=float(np.mean(out.run.acceptance_rate)),
-                   solver_calls=int(np.sum(out.run.num_solver_calls)))  # fmt: skip
+                   sample_stats=stats, wall_s=wall, alpha=config.alpha,
+                   predictive_action=predictive, convergence=convergence,
+                   acceptance_rate=acceptance_rate, solver_calls=solver_calls)  # fmt: skip

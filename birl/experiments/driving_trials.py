@@ -74,12 +74,15 @@ def trial_birl_config(**changes):
 
 def trial_config(domain: str, *, data=None, folds: int | None = None,
                  num_warmup: int | None = None, num_samples: int | None = None,
-                 max_samples: int | None = None):  # fmt: skip
+                 max_samples: int | None = None, sampler: str | None = None,
+                 prior: str | None = None):  # fmt: skip
     """The trial configuration of a driving domain from the command line's choices.
 
     ``data``: the pairs file (car following) or NGSIM file(s) (merge); ``num_samples`` sets
     the thinning (:func:`~birl.experiments.driving.thinning_for`) and, unless given,
-    ``max_samples = 4 · num_samples``; what is not given keeps :func:`trial_birl_config`'s.
+    ``max_samples = 4 · num_samples``; ``sampler`` and ``prior`` are
+    :class:`~birl.experiments.driving.DrivingBIRLConfig`'s; what is not given keeps
+    :func:`trial_birl_config`'s.
     """
     from birl.experiments.driving import thinning_for
 
@@ -89,6 +92,9 @@ def trial_config(domain: str, *, data=None, folds: int | None = None,
                        max_samples=4 * int(num_samples))  # fmt: skip
     if max_samples is not None:
         changes["max_samples"] = int(max_samples)
+    for name, value in (("sampler", sampler), ("prior", prior)):
+        if value is not None:
+            changes[name] = str(value)
     birl = trial_birl_config(**changes)
     data = None if data is None else str(data)
     if domain == "carfollowing":

@@ -335,7 +335,7 @@ def experiment(
     samples: int = _driving("N", "first round's iterations per chain (default 1000)", min=4),
     max_samples: int = _driving("N", "cap on the iterations per chain (4 × --samples)", min=4),
     sampler: str = _driving(
-        "NAME", "BIRL's sampler: policywalk (default) or nuts (4 × (300 + 400) NUTS iterations)"
+        "NAME", "BIRL's sampler: policywalk (default) or nuts (as `birl carfollowing fit`)"
     ),
     prior: str = _driving("NAME", "BIRL's reward prior: uniform (default) or gp"),
 ):

@@ -178,19 +178,14 @@ def _print_carfollowing(result, out: Path) -> None:
 
 
 _SAMPLER_HELP = (
-    "nuts (default): NUTS on the continuous posterior, one run of --nuts-warmup + "
-    "--nuts-samples per chain, judged on the centred reward; policywalk: adapted PolicyWalk "
-    "extended until converged (--warmup, --samples, --max-samples)"
+    "nuts (default): NUTS on the continuous posterior, --nuts-warmup + --nuts-samples per "
+    "chain, extended (doubling, at most 1,600 draws) until the centred reward has mixed; "
+    "policywalk: adapted PolicyWalk extended until converged (--warmup, --samples, "
+    "--max-samples)"
 )
-
-
-def _sampler_options(sampler: str, prior: str, nuts_warmup: int, nuts_samples: int) -> dict:
-    """The ``DrivingBIRLConfig`` fields of the ``--sampler``/``--prior``/``--nuts-*`` options."""
-    if sampler not in ("policywalk", "nuts"):
-        raise UsageError(f"--sampler must be 'policywalk' or 'nuts'; got {sampler!r}")
-    if prior not in ("uniform", "gp"):
-        raise UsageError(f"--prior must be 'uniform' or 'gp'; got {prior!r}")
-    return dict(sampler=sampler, prior=prior, nuts_warmup=nuts_warmup, nuts_samples=nuts_samples)
+_SAMPLER_FLAGS = dict(sampler="--sampler", prior="--prior", nuts_warmup="--nuts-warmup",
+                      nuts_samples="--nuts-samples")  # fmt: skip
+"""``DrivingBIRLConfig``'s names of the sampler options, for :func:`birl.cli._flags`."""
 
 
 def _sampler_flags():
@@ -274,6 +269,7 @@ def carfollowing_fit(
         num_warmup="--warmup",
         num_chains="--chains",
         num_starts="--idm-starts",
+        **_SAMPLER_FLAGS,
     ):
         birl = DrivingBIRLConfig(
             num_warmup=warmup,
@@ -282,7 +278,10 @@ def carfollowing_fit(
             num_chains=chains,
             thinning=thinning_for(samples),
             progress=progress,
-            **_sampler_options(sampler, prior, nuts_warmup, nuts_samples),
+            sampler=sampler,
+            prior=prior,
+            nuts_warmup=nuts_warmup,
+            nuts_samples=nuts_samples,
         )
         result = run_carfollowing(
             out,
@@ -347,11 +346,12 @@ def carfollowing_crossvalidate(
 
     _check_pairs_option(pairs, "--pairs")
     _check_output_folder(out)
-    with _flags(num_samples="--samples", max_samples="--max-samples", num_warmup="--warmup"):
-        chosen = _sampler_options(sampler, prior, nuts_warmup, nuts_samples)
+    with _flags(num_samples="--samples", max_samples="--max-samples", num_warmup="--warmup",
+                **_SAMPLER_FLAGS):  # fmt: skip
         birl = DrivingBIRLConfig(num_warmup=warmup, num_samples=samples, max_samples=max_samples,
                                  thinning=thinning_for(samples), progress=progress,
-                                 **chosen)  # fmt: skip
+                                 sampler=sampler, prior=prior, nuts_warmup=nuts_warmup,
+                                 nuts_samples=nuts_samples)  # fmt: skip
         result = crossvalidate_carfollowing(out, pairs=pairs, folds=folds, seed=seed, birl=birl,
                                             workers=workers)  # fmt: skip
     cols = ["method", "mean_rmse_gap_m", "median_rmse_gap_m", "mean_rmse_speed_mps",

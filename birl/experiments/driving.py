@@ -4,8 +4,8 @@ Shared by the car-following (:mod:`birl.experiments.carfollowing`) and merge
 (:mod:`birl.experiments.highway`) drivers: :func:`fit_birl` runs PolicyWalk with the exact
 solver through :func:`birl.experiments.run_until_converged` (≥ 4 chains from over-dispersed
 starts, extended until every state's rank-normalised R-hat ≤ ``rhat_max`` and bulk ESS ≥
-``ess_min`` or a cap), or NUTS (``sampler="nuts"``: :func:`birl.inference.run_nuts`, one
-fixed-length run judged on the centred reward), then solves the MDP for the posterior-mean
+``ess_min`` or a cap), or NUTS (``sampler="nuts"``: :func:`birl.inference.run_nuts`,
+extended in the same way, judged on the centred reward), then solves the MDP for the posterior-mean
 reward ``R̄`` and for each of a thinned set of posterior draws, giving three action maps
 (:data:`BIRL_METHODS`):
 
@@ -272,8 +272,8 @@ def fit_birl(
     label: str = "BIRL chains",
 ) -> BIRLFit:
     """BIRL by PolicyWalk with the exact solver run until converged, or by NUTS
-    (``config.sampler="nuts"``, one fixed-length run judged on the centred reward, see
-    :class:`DrivingBIRLConfig`); deterministic per key.
+    (``config.sampler="nuts"``, extended until converged as judged on the centred reward,
+    see :class:`DrivingBIRLConfig`); deterministic per key.
 
     Parameters
     ----------
@@ -292,7 +292,7 @@ def fit_birl(
         Draws (chain, draw, S), ``R̄`` and its std, ``Q*(·, ·; R̄)`` (S, K), the optimal
         candidates, the action maps (:meth:`BIRLFit.actions`), the convergence verdict. A
         :class:`~birl.experiments.NotConvergedWarning` names the worst R-hat and ESS when the
-        cap stopped the chains (NUTS: when its run did not reach the thresholds).
+        cap stopped the chains.
     """
     import jax
 

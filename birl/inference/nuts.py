@@ -283,60 +283,29 @@ def _sample(alg: NUTSAlgorithm, state, num_samples: int):
     return draws, stats, adapt.step_size, adapt.inverse_mass_matrix, last
 
 
-def _compiled_continuation(problem, model_kwargs, settings, traced, states):
-    """``(chains, compile_time)``: the compiled ``chains(states, demos)`` that draws
-    ``settings[1]`` more transitions from each chain's state (cached as
-    :func:`_compiled_chains`)."""
+def _compiled_chains(problem, model_kwargs, settings, traced, args, *, resume: bool = False):
+    """``(chains, compile_time)``: the compiled program ``chains(args, demos)`` for a problem,
+    model, NUTS settings and the shapes of ``args`` (cached), and the seconds it took to
+    build it. ``args`` are the chains' keys (start, warm up, sample), or with ``resume`` their
+    last states (``settings[1]`` more transitions from each, no warm-up)."""
     key = repr(
         (
-            "continue",
+            resume,
             _fingerprint(problem),
             [(np.shape(x), str(x.dtype)) for x in jax.tree.leaves(traced)],
             tuple(sorted((k, _model_key(v)) for k, v in model_kwargs.items())),
             settings,
-            [(np.shape(x), str(x.dtype)) for x in jax.tree.leaves(states)],
+            [(np.shape(x), str(x.dtype)) for x in jax.tree.leaves(args)],
         )
     )
     if key in _CACHE:
         _CACHE.move_to_end(key)
         return _CACHE[key], 0.0
     start = time.perf_counter()
-    # no warm-up: nothing adapts whatever the state's iteration count
-    settings = (0, *settings[1:])
-    bind = _nuts_binder(problem, model_kwargs, settings, traced, jax.random.key(0))
-
-    def chains(states, demos):
-        alg = bind(demos)
-        # numpyro's sample kernel reads settings its init kernel records when traced (tree
-        # depth, warm-up length); the init's own result is unused, so it is compiled away
-        alg.init(jax.random.key(0))
-        return lax.map(lambda st: _sample(alg, st, settings[1]), states)
-
-    compiled = jax.jit(chains).lower(states, traced).compile()
-    _CACHE[key] = compiled
-    while len(_CACHE) > _CACHE_SIZE:
-        _CACHE.popitem(last=False)
-    return _CACHE[key], time.perf_counter() - start
-
-
-def _compiled_chains(problem, model_kwargs, settings, traced, keys):
-    """``(chains, compile_time)``: the compiled program ``chains(keys, demos)`` for a problem,
-    model, NUTS settings and number of chains (cached), and the seconds it took to build it."""
-    key = repr(
-        (
-            _fingerprint(problem),
-            [(np.shape(x), str(x.dtype)) for x in jax.tree.leaves(traced)],
-            tuple(sorted((k, _model_key(v)) for k, v in model_kwargs.items())),
-            settings,
-            keys.shape,
-        )
-    )
-    if key in _CACHE:
-        _CACHE.move_to_end(key)
-        return _CACHE[key], 0.0
-    start = time.perf_counter()
+    if resume:  # no warm-up: nothing adapts whatever the state's iteration count
+        settings = (0, *settings[1:])
     num_warmup, num_samples = settings[:2]
-    bind = _nuts_binder(problem, model_kwargs, settings, traced, keys[0])
+    bind = _nuts_binder(problem, model_kwargs, settings, traced, jax.random.key(0))
 
     def one_chain(key, demos):
         # The NUTS functions of these (traced) demonstrations; each step with the state's
@@ -349,7 +318,14 @@ def _compiled_chains(problem, model_kwargs, settings, traced, keys):
     def chains(keys, demos):
         return lax.map(lambda k: one_chain(k, demos), keys)
 
-    compiled = jax.jit(chains).lower(keys, traced).compile()
+    def resumed(states, demos):
+        alg = bind(demos)
+        # numpyro's sample kernel reads settings its init kernel records when traced (tree
+        # depth, warm-up length); the init's own result is unused, so it is compiled away
+        alg.init(jax.random.key(0))
+        return lax.map(lambda st: _sample(alg, st, num_samples), states)
+
+    compiled = jax.jit(resumed if resume else chains).lower(args, traced).compile()
     _CACHE[key] = compiled
     while len(_CACHE) > _CACHE_SIZE:
         _CACHE.popitem(last=False)
@@ -475,14 +451,13 @@ def run_nuts(
     if not jax.dtypes.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
         key = jax.random.wrap_key_data(jnp.asarray(key, jnp.uint32))
     if continue_from is None:
-        keys = jax.random.split(key, int(num_chains))
-        chains, compile_time = _compiled_chains(problem, model_kwargs, settings, traced, keys)
-        args = keys
+        args = jax.random.split(key, int(num_chains))
+    elif not isinstance(continue_from, NUTSRun) or continue_from.last_state is None:
+        raise TypeError("continue_from must be a NUTSRun returned by run_nuts")
     else:
-        if not isinstance(continue_from, NUTSRun) or continue_from.last_state is None:
-            raise TypeError("continue_from must be a NUTSRun returned by run_nuts")
         args = continue_from.last_state
-        chains, compile_time = _compiled_continuation(problem, model_kwargs, settings, traced, args)
+    chains, compile_time = _compiled_chains(problem, model_kwargs, settings, traced, args,
+                                            resume=continue_from is not None)  # fmt: skip
     start = time.perf_counter()
     draws, stats, step_size, inv_mass, last = jax.block_until_ready(chains(args, traced))
     sampling_time = time.perf_counter() - start

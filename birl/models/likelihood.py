@@ -89,8 +89,8 @@ def log_likelihood(problem: Problem, demos: Demonstrations, q_values, alpha: flo
     -0.28768...
     """
     states, actions = demos.pairs()
-    # normalised once per state (S, K), then gathered per pair: the same numbers as
-    # normalising each gathered row, without N·K exponentials and logarithms
+    # normalised once per state (S, K), then gathered per pair: the values of normalising
+    # each gathered row (up to the order of the sums), without N·K exponentials and logs
     logp = jax.nn.log_softmax(alpha * jnp.asarray(q_values), axis=-1)[jnp.asarray(states)]
     if problem.is_continuous:
         return jnp.sum(logsumexp(logp + demos.log_emission(problem), axis=-1))

@@ -235,3 +235,25 @@ def test_nuts_model_runs_under_numpyro_mcmc():
     mcmc = MCMC(NUTS(nuts_model), num_warmup=20, num_samples=10, progress_bar=False)
     mcmc.run(jax.random.key(0), problem, demos, alpha=2.0)
     assert mcmc.get_samples()["reward"].shape == (10, 3)
+
+
+def test_parallel_chains_are_the_sequential_chains_bit_for_bit(monkeypatch):
+    """``chain_method="parallel"`` (one single-chain program per thread) draws exactly what
+    ``"sequential"`` (all chains in one ``lax.map`` program) draws, continuation included."""
+    import birl.inference.nuts as nuts_mod
+
+    monkeypatch.setattr(nuts_mod, "available_cores", lambda: 2)  # threads even on one core
+    problem = _held_out_mdp()
+    demos = Demonstrations(states=np.array([0, 1, 2, 2]), actions=np.array([1, 1, 0, 0]))
+    kw = dict(rng_key=jax.random.key(11), num_warmup=40, num_samples=25, num_chains=3, alpha=2.0)
+    seq = run_nuts(problem, demos, chain_method="sequential", **kw)
+    par = run_nuts(problem, demos, chain_method="parallel", **kw)
+    np.testing.assert_array_equal(par.reward, seq.reward)
+    for k in seq.sample_stats:
+        np.testing.assert_array_equal(par.sample_stats[k], seq.sample_stats[k])
+    np.testing.assert_array_equal(par.step_size, seq.step_size)
+    more_seq = run_nuts(problem, demos, continue_from=seq, chain_method="sequential", **kw)
+    more_par = run_nuts(problem, demos, continue_from=par, chain_method="parallel", **kw)
+    np.testing.assert_array_equal(more_par.reward, more_seq.reward)
+    with pytest.raises(ValueError, match="unknown chain_method 'vectorized'"):
+        run_nuts(problem, demos, chain_method="vectorized", **kw)

@@ -204,7 +204,8 @@ def save_fit(fit: CarFollowingFit, fit_dir) -> Path:
         format=FIT_FORMAT,
         seed=fit.seed,
         config=_config_dict(fit.config),
-        birl_config=dataclasses.asdict(fit.birl_config) | {"progress": None},
+        birl_config=dataclasses.asdict(fit.birl_config)
+        | {"progress": None, "nuts_chain_method": None},  # how it ran, not what it fitted
         convergence=f.convergence,
         acceptance_rate=f.acceptance_rate,
         solver_calls=f.solver_calls,
@@ -248,7 +249,8 @@ def load_fit(fit_dir) -> CarFollowingFit:
     binning = Binning(names=tuple(b["names"]), edges=tuple(tuple(e) for e in b["edges"]),
                       limits=tuple(tuple(x) for x in b["limits"]))  # fmt: skip
     config = CarFollowingConfig(binning=binning, **cfg)
-    bcfg = {k: v for k, v in meta["birl_config"].items() if k != "progress"}
+    bcfg = {k: v for k, v in meta["birl_config"].items()
+            if k not in ("progress", "nuts_chain_method")}  # fmt: skip
     fields = {f.name for f in dataclasses.fields(IDMParams)}
     idm = IDMParams(**{k: v for k, v in meta["idm"].items() if k in fields})
     info = {k: v for k, v in meta["idm"].items() if k not in fields}
@@ -561,6 +563,9 @@ def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int
     if workers == 1 or len(jobs) == 1:
         results = [run_carfollowing(**job) for job in jobs]
     else:
+        for job in jobs:  # the worker processes fill the cores: no NUTS threads inside them
+            b = DrivingBIRLConfig() if job["birl"] is None else job["birl"]
+            job["birl"] = dataclasses.replace(b, nuts_chain_method="sequential")
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 

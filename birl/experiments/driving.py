@@ -116,6 +116,10 @@ class DrivingBIRLConfig(BIRLConfig):
     """NUTS's dual-averaging target."""
     dense_mass: bool = False
     """NUTS adapts a dense (``True``) or a diagonal mass matrix in warm-up."""
+    nuts_chain_method: str = "parallel"
+    """``"parallel"``: the NUTS chains run as many at once as there are cores (threads);
+    ``"sequential"``: one after the other (:func:`birl.inference.run_nuts`; the same draws).
+    A cross-validation over worker processes runs its folds' chains sequentially."""
     progress: bool = True
     """A progress bar on stderr while the chains run."""
 
@@ -153,6 +157,11 @@ class DrivingBIRLConfig(BIRLConfig):
                 f"({self.nuts_samples})"
             )
         check_int("max_tree_depth", self.max_tree_depth, 1)
+        if self.nuts_chain_method not in ("parallel", "sequential"):
+            raise ValueError(
+                "nuts_chain_method must be 'parallel' or 'sequential'; got "
+                f"{self.nuts_chain_method!r}"
+            )
         if not 0.0 < self.target_accept_prob < 1.0:
             raise ValueError(
                 f"target_accept_prob must be in (0, 1); got {self.target_accept_prob!r}"
@@ -386,7 +395,8 @@ def _fit_nuts(problem: Problem, demos: Demonstrations, rng_key, config: DrivingB
     common = dict(prior=config.prior, r_max=config.r_max, alpha=config.alpha, gp=gp,
                   max_tree_depth=config.max_tree_depth, dense_mass=config.dense_mass,
                   target_accept_prob=config.target_accept_prob, num_chains=config.num_chains,
-                  num_warmup=config.nuts_warmup)  # fmt: skip
+                  num_warmup=config.nuts_warmup,
+                  chain_method=config.nuts_chain_method)  # fmt: skip
     run = run_nuts(problem, demos, rng_key=rng_key, num_samples=config.nuts_samples, **common)
     parts = [run]
     while True:

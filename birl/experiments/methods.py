@@ -206,6 +206,7 @@ def _nuts(world, demos: Demonstrations, rng_key, config: NUTSConfig) -> TrialRes
         alpha=alpha,
         target_accept_prob=config.target_accept_prob,
         max_tree_depth=config.max_tree_depth,
+        chain_method="sequential",  # the runner's worker processes fill the cores
     )
     draws = np.asarray(run.reward, dtype=np.float64)
     diag = run_diagnostics({"reward": draws})

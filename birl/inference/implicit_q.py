@@ -51,6 +51,12 @@ __all__ = ["NUTS_SOLVERS", "differentiable_q", "expect_transpose"]
 NUTS_SOLVERS = ("lu", "iterative")
 """The forward/adjoint solvers of :func:`differentiable_q`."""
 
+SWEEPS_PER_CHECK = 4
+"""Sweeps of value iteration (and of the adjoint's Neumann iteration) between two convergence
+checks. On CPU a check (a reduction and the loop's condition) costs about as much as a sweep:
+checking every 4th sweep took the compiled log-likelihood gradient from 0.47 to 0.34 ms at 256
+states (Levine n = 16) and from 0.33 to 0.29 ms on thesis setting 5 (the changelog)."""
+
 
 # --------------------------------------------------------------------------- linear algebra
 def expect_transpose(problem: Problem, g):
@@ -127,24 +133,31 @@ def _tolerances(dtype, gamma, tol):
 
 
 def _value_iteration(problem: Problem, reward, rtol, max_iter):
-    """``V ← max_k (R + γ T V)`` from ``V₀ = R / (1 − γ)`` until the sweep's change is below
-    ``rtol · max|R| / (1 − γ)``; returns ``(V, Q = R + γ T V)``."""
+    """``V ← max_k (R + γ T V)`` from ``V₀ = R / (1 − γ)`` until a sweep's change is below
+    ``rtol · max|R| / (1 − γ)``; returns ``(V, Q = R + γ T V)``.
+
+    The loop runs :data:`SWEEPS_PER_CHECK` sweeps between convergence checks (the check, a
+    reduction and a loop condition, costs about as much as a sweep on CPU), so it may run up to
+    ``SWEEPS_PER_CHECK − 1`` sweeps past the first that met the tolerance (a closer ``V``)."""
     g = problem.gamma
     scale = jnp.max(jnp.abs(reward)) / (1.0 - g) + jnp.finfo(reward.dtype).tiny
     atol = rtol * scale
 
+    def sweep(v):
+        return jnp.max(_q_values(problem, reward, v), axis=1)
+
     def cond(c):
-        return (c[2] > atol) & (c[3] < max_iter)
+        return (c[1] > atol) & (c[2] < max_iter)
 
     def body(c):
-        v, _, _, it = c
-        q = _q_values(problem, reward, v)
-        v_new = jnp.max(q, axis=1)
-        return v_new, q, jnp.max(jnp.abs(v_new - v)), it + 1
+        v, _, it = c
+        for _ in range(SWEEPS_PER_CHECK - 1):
+            v = sweep(v)
+        v_new = sweep(v)
+        return v_new, jnp.max(jnp.abs(v_new - v)), it + SWEEPS_PER_CHECK
 
     v0 = reward / (1.0 - g)
-    q0 = _q_values(problem, reward, v0)
-    v, q, _, _ = lax.while_loop(cond, body, (v0, q0, jnp.array(jnp.inf, reward.dtype), 0))
+    v, _, _ = lax.while_loop(cond, body, (v0, jnp.array(jnp.inf, reward.dtype), 0))
     return v, problem.q_values(reward, v)
 
 
@@ -181,10 +194,13 @@ def _lu_forward(problem: Problem, reward, rtol, max_iter):
 
 
 def _neumann_adjoint(problem: Problem, policy, b, rtol, max_iter, inverse=None):
-    """``w = (I − γ T_π)⁻ᵀ b`` by ``w ← b + γ T_πᵀ w`` until the change is below
-    ``rtol · max|w|``."""
+    """``w = (I − γ T_π)⁻ᵀ b`` by ``w ← b + γ T_πᵀ w`` until a sweep's change is below
+    ``rtol · max|w|`` (checked every :data:`SWEEPS_PER_CHECK` sweeps, as value iteration)."""
     rows = _policy_rows(problem, policy)
     g = problem.gamma
+
+    def sweep(w):
+        return b + g * _policy_matvec_t(problem, rows, w, inverse)
 
     def cond(c):
         w, delta, it = c
@@ -192,8 +208,10 @@ def _neumann_adjoint(problem: Problem, policy, b, rtol, max_iter, inverse=None):
 
     def body(c):
         w, _, it = c
-        w_new = b + g * _policy_matvec_t(problem, rows, w, inverse)
-        return w_new, jnp.max(jnp.abs(w_new - w)), it + 1
+        for _ in range(SWEEPS_PER_CHECK - 1):
+            w = sweep(w)
+        w_new = sweep(w)
+        return w_new, jnp.max(jnp.abs(w_new - w)), it + SWEEPS_PER_CHECK
 
     w, _, _ = lax.while_loop(cond, body, (b, jnp.array(jnp.inf, b.dtype), 0))
     return w

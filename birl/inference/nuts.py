@@ -13,8 +13,10 @@ one compilation.
 from __future__ import annotations
 
 import hashlib
+import os
 import time
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -26,16 +28,19 @@ from jax import lax
 from numpyro.infer.hmc import hmc
 from numpyro.infer.util import initialize_model
 
+from birl.inference import implicit_q
 from birl.inference.implicit_q import NUTS_SOLVERS, differentiable_q, expect_transpose
 from birl.models.demonstrations import Demonstrations
 from birl.models.likelihood import birl_model
 from birl.models.problem import Problem
 
 __all__ = [
+    "CHAIN_METHODS",
     "NUTSAlgorithm",
     "NUTSInfo",
     "NUTSRun",
     "NUTS_SOLVERS",
+    "available_cores",
     "build_nuts",
     "differentiable_q",
     "expect_transpose",
@@ -46,6 +51,17 @@ __all__ = [
 
 _CACHE: OrderedDict = OrderedDict()
 _CACHE_SIZE = 8
+
+CHAIN_METHODS = ("parallel", "sequential")
+"""How :func:`run_nuts` runs its chains."""
+
+
+def available_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask, else ``os.cpu_count()``)."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except AttributeError:  # not on Linux
+        return max(os.cpu_count() or 1, 1)
 
 
 # --------------------------------------------------------------------------- model
@@ -136,7 +152,8 @@ class NUTSRun(NamedTuple):
     inverse_mass_matrix: np.ndarray
     """(chain, D) or (chain, D, D) the adapted inverse mass matrix (unconstrained space)."""
     sampling_time: float
-    """Seconds of the compiled chains (warm-up and sampling, all chains)."""
+    """Wall-clock seconds of the compiled chains (warm-up and sampling, all chains; with
+    ``chain_method="parallel"`` several chains at once)."""
     compile_time: float
     """Seconds spent tracing and compiling (0 when the compiled chain came from the cache)."""
     last_state: Any = None
@@ -291,6 +308,7 @@ def _compiled_chains(problem, model_kwargs, settings, traced, args, *, resume: b
     key = repr(
         (
             resume,
+            implicit_q.SWEEPS_PER_CHECK,  # read when the potential is traced
             _fingerprint(problem),
             [(np.shape(x), str(x.dtype)) for x in jax.tree.leaves(traced)],
             tuple(sorted((k, _model_key(v)) for k, v in model_kwargs.items())),
@@ -351,6 +369,7 @@ def run_nuts(
     solver: str = "iterative",
     init_radius: float = 2.0,
     continue_from: NUTSRun | None = None,
+    chain_method: str = "parallel",
 ) -> NUTSRun:
     """NUTS on the BIRL posterior (numpyro's NUTS kernel), compiled end to end.
 
@@ -371,8 +390,7 @@ def run_nuts(
     num_warmup, num_samples : int
         Warm-up (adaptation, discarded) and recorded iterations per chain.
     num_chains : int
-        Chains, run one after the other inside one compiled program (``lax.map``: the
-        package's machines have few cores), each from its own over-dispersed start, uniform on
+        Chains, each from its own over-dispersed start, uniform on
         ``[−init_radius, init_radius]`` in the unconstrained space (for the uniform prior on
         ``[−r_max, r_max]`` that is ``r ∈ ±r_max·tanh(init_radius / 2)`` = ±0.76 r_max).
     prior, r_max, sigma, alpha, gp
@@ -388,6 +406,13 @@ def run_nuts(
         mass matrix they adapted (no warm-up: ``num_warmup``, ``rng_key``, ``num_chains`` and
         ``init_radius`` are not used). The draws are exactly those a single run of the summed
         length would have made after the first run's.
+    chain_method : {"parallel", "sequential"}
+        ``"parallel"`` (default): one compiled single-chain program, run for as many chains
+        at once as the process has cores (:func:`available_cores`), each call in its own
+        thread (XLA releases the GIL while it runs). ``"sequential"``: all chains one after
+        the other inside one compiled program (``lax.map``). The draws are the same, bit for
+        bit (tested); on one core, or inside a pool of worker processes that already fills the
+        cores, ``"sequential"`` avoids the threads.
 
     Returns
     -------
@@ -399,7 +424,8 @@ def run_nuts(
     -----
     This is numpyro's NUTS (``numpyro.infer.hmc.hmc(algo="NUTS")``, the kernel behind
     ``MCMC(NUTS(model))``) driven by one ``jax.jit`` program: initialisation, warm-up and
-    sampling of all chains. ``numpyro.infer.MCMC`` would compile its loop again for every
+    sampling of one chain (``"parallel"``) or of all (``"sequential"``). ``numpyro.infer.MCMC``
+    would compile its loop again for every
     chain and every new set of demonstrations; here the
     program is cached per (problem content, demonstration shapes, model settings, NUTS
     settings) and the demonstrations are its argument, so the trials of an experiment
@@ -436,6 +462,8 @@ def run_nuts(
         raise ValueError(f"init_radius must be positive; got {init_radius}")
     if solver not in NUTS_SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; expected one of {NUTS_SOLVERS}")
+    if chain_method not in CHAIN_METHODS:
+        raise ValueError(f"unknown chain_method {chain_method!r}; expected one of {CHAIN_METHODS}")
     traced = _traced_demos(problem, demos)
     model_kwargs = dict(prior=prior, r_max=r_max, sigma=sigma, alpha=alpha, gp=gp)
     settings = (
@@ -456,10 +484,23 @@ def run_nuts(
         raise TypeError("continue_from must be a NUTSRun returned by run_nuts")
     else:
         args = continue_from.last_state
-    chains, compile_time = _compiled_chains(problem, model_kwargs, settings, traced, args,
-                                            resume=continue_from is not None)  # fmt: skip
-    start = time.perf_counter()
-    draws, stats, step_size, inv_mass, last = jax.block_until_ready(chains(args, traced))
+    resume = continue_from is not None
+    n = int(jax.tree.leaves(args)[0].shape[0])
+    threads = min(n, available_cores()) if chain_method == "parallel" else 1
+    if threads <= 1:
+        chains, compile_time = _compiled_chains(problem, model_kwargs, settings, traced, args,
+                                                resume=resume)  # fmt: skip
+        start = time.perf_counter()
+        out = jax.block_until_ready(chains(args, traced))
+    else:
+        per_chain = [jax.tree.map(lambda x, i=i: x[i : i + 1], args) for i in range(n)]
+        chains, compile_time = _compiled_chains(problem, model_kwargs, settings, traced,
+                                                per_chain[0], resume=resume)  # fmt: skip
+        start = time.perf_counter()
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            parts = list(pool.map(lambda a: jax.block_until_ready(chains(a, traced)), per_chain))
+        out = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+    draws, stats, step_size, inv_mass, last = out
     sampling_time = time.perf_counter() - start
     diverging, num_steps, accept_prob, energy = (np.asarray(x) for x in stats)
     sample_stats = {

@@ -257,3 +257,30 @@ def test_parallel_chains_are_the_sequential_chains_bit_for_bit(monkeypatch):
     np.testing.assert_array_equal(more_par.reward, more_seq.reward)
     with pytest.raises(ValueError, match="unknown chain_method 'vectorized'"):
         run_nuts(problem, demos, chain_method="vectorized", **kw)
+
+
+def test_run_nuts_until_converged_doubles_to_the_cap_and_warns():
+    """An unreachable ESS threshold: rounds of 20, 20 and 40 draws (doubling) up to the cap of
+    80, a warning, ``stopped_by == "cap"``; the joined draws are one 80-draw run's."""
+    from birl.inference import NotConvergedWarning, run_nuts_until_converged
+
+    problem = _held_out_mdp()
+    demos = Demonstrations(states=np.array([0, 1, 2, 2]), actions=np.array([1, 1, 0, 0]))
+    kw = dict(rng_key=jax.random.key(7), num_warmup=30, num_chains=2, alpha=2.0)
+    seen = []
+    with pytest.warns(NotConvergedWarning, match="NOT CONVERGED.*80 draws per chain"):
+        out = run_nuts_until_converged(problem, demos, num_samples=20, max_samples=80,
+                                       ess_min=1e9, callback=lambda n, s: seen.append(n),
+                                       **kw)  # fmt: skip
+    assert out.stopped_by == "cap" and not out.converged and out.num_samples == 80
+    assert [h[0] for h in out.history] == seen == [20, 40, 80]
+    whole = run_nuts(problem, demos, num_samples=80, **kw)
+    np.testing.assert_array_equal(out.run.reward, whole.reward)
+    np.testing.assert_array_equal(
+        out.run.sample_stats["num_steps"], whole.sample_stats["num_steps"]
+    )
+    centred = run_nuts_until_converged(problem, demos, num_samples=20, max_samples=20,
+                                       centre=True, warn=False, **kw)  # fmt: skip
+    assert centred.raw_summary.rhat_max != centred.summary.rhat_max
+    with pytest.raises(ValueError, match=r"max_samples \(10\) must be >= num_samples \(20\)"):
+        run_nuts_until_converged(problem, demos, num_samples=20, max_samples=10, **kw)

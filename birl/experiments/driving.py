@@ -384,41 +384,33 @@ def _fit_nuts(problem: Problem, demos: Demonstrations, rng_key, config: DrivingB
               label: str, gp):  # fmt: skip
     """NUTS for :func:`fit_birl` (``sampler="nuts"``): draws, stats, wall, convergence, …"""
     from birl.inference.converge import NotConvergedWarning
-    from birl.inference.convergence import summarise_convergence
-    from birl.inference.nuts import run_nuts
+    from birl.inference.nuts import run_nuts_until_converged
 
     if config.progress:
         print(f"{label}: NUTS, {config.num_chains} chains × ({config.nuts_warmup} warm-up + "
               f"{config.nuts_samples}) iterations, tree depth <= {config.max_tree_depth} ...",
               file=sys.stderr, flush=True)  # fmt: skip
     t0 = time.perf_counter()
-    common = dict(prior=config.prior, r_max=config.r_max, alpha=config.alpha, gp=gp,
-                  max_tree_depth=config.max_tree_depth, dense_mass=config.dense_mass,
-                  target_accept_prob=config.target_accept_prob, num_chains=config.num_chains,
-                  num_warmup=config.nuts_warmup,
-                  chain_method=config.nuts_chain_method)  # fmt: skip
-    run = run_nuts(problem, demos, rng_key=rng_key, num_samples=config.nuts_samples, **common)
-    parts = [run]
-    while True:
-        draws = np.concatenate([np.asarray(r.reward, dtype=np.float64) for r in parts], axis=1)
-        centred = draws - draws.mean(-1, keepdims=True)
-        s = summarise_convergence(centred, rhat_max=config.rhat_max, ess_min=config.ess_min)
-        done = draws.shape[1]
+
+    def report(done, s):
         more = min(done, config.nuts_max_samples - done)
-        if s.converged or more <= 0:
-            break
-        if config.progress:
+        if config.progress and not s.converged and more > 0:
             print(f"{label}: NUTS after {done} draws per chain: {s.message()} (centred "
                   f"reward); {more} more ...", file=sys.stderr, flush=True)  # fmt: skip
-        run = run_nuts(problem, demos, rng_key=rng_key, num_samples=more, continue_from=run,
-                       **common)  # fmt: skip
-        parts.append(run)
+
+    out = run_nuts_until_converged(
+        problem, demos, rng_key=rng_key, num_warmup=config.nuts_warmup,
+        num_samples=config.nuts_samples, max_samples=config.nuts_max_samples,
+        rhat_max=config.rhat_max, ess_min=config.ess_min, centre=True, warn=False,
+        callback=report, prior=config.prior, r_max=config.r_max, alpha=config.alpha, gp=gp,
+        max_tree_depth=config.max_tree_depth, dense_mass=config.dense_mass,
+        target_accept_prob=config.target_accept_prob, num_chains=config.num_chains,
+        chain_method=config.nuts_chain_method,
+    )  # fmt: skip
     wall = time.perf_counter() - t0
-    raw = summarise_convergence(draws, rhat_max=config.rhat_max, ess_min=config.ess_min)
-    stats = {
-        k: np.concatenate([np.asarray(r.sample_stats[k]) for r in parts], axis=1)
-        for k in run.sample_stats
-    }
+    s, raw, done = out.summary, out.raw_summary, out.num_samples
+    draws = np.asarray(out.run.reward, dtype=np.float64)
+    stats = {k: np.asarray(v) for k, v in out.run.sample_stats.items()}
     divergences = int(np.sum(stats["diverging"]))
     stopped = (
         "convergence" if s.converged else f"the cap nuts_max_samples={config.nuts_max_samples}"

@@ -164,17 +164,29 @@ class NUTSConfig:
     """Chains, from over-dispersed starts, run one after the other."""
     num_warmup: int = 500
     """Adaptation iterations per chain (discarded)."""
-    num_samples: int = 1000
-    """Recorded iterations per chain."""
+    num_samples: int = 500
+    """Draws per chain of the first round (the chains are then extended, doubling, from where
+    they stopped until converged or ``max_samples``)."""
+    max_samples: int = 4000
+    """Cap on the draws per chain."""
+    rhat_max: float = 1.01
+    """Worst rank-normalised split R-hat a converged run reaches (1.01, NUTS's threshold)."""
+    ess_min: float = 400.0
+    """Least bulk ESS a converged run reaches."""
     target_accept_prob: float = 0.8
     """Dual-averaging target of the step size."""
     max_tree_depth: int = 10
     """Largest NUTS tree (``2^depth − 1`` leapfrog steps)."""
 
     def __post_init__(self):
-        for name in ("num_chains", "num_samples", "max_tree_depth"):
+        for name in ("num_chains", "num_samples", "max_samples", "max_tree_depth"):
             check_int(f"NUTSConfig.{name}", getattr(self, name))
         check_int("NUTSConfig.num_warmup", self.num_warmup, 0)
+        if self.max_samples < self.num_samples:
+            raise ValueError(
+                f"NUTSConfig.max_samples ({self.max_samples}) must be >= num_samples "
+                f"({self.num_samples})"
+            )
         if not 0.0 < self.target_accept_prob < 1.0:
             raise ValueError(
                 f"NUTSConfig.target_accept_prob must lie in (0, 1); got {self.target_accept_prob}"

@@ -22,9 +22,9 @@ a Bayesian method. :data:`METHODS` registers them by name:
 ``birl-trpo``     PolicyWalk on ``Q_TRPO(R)`` with delayed acceptance (the exact lifted
                   posterior screens each proposal; :mod:`birl.experiments.trpo_method`) —
                   registered only if ``birl.inference.solvers.trpo`` imports (it needs torch)
-``birl-nuts``     NUTS (:func:`birl.inference.run_nuts`, the implicit derivative of ``Q*``),
-                  uniform prior on ``[-1, 1]^S``, α as ``birl-exact``, 4 chains (see
-                  :class:`NUTSConfig`)
+``birl-nuts``     NUTS (:func:`birl.inference.run_nuts_until_converged`, the implicit
+                  derivative of ``Q*``), uniform prior on ``[-1, 1]^S``, α as
+                  ``birl-exact``, 4 chains until R-hat ≤ 1.01 (see :class:`NUTSConfig`)
 ``gpirl``         :func:`birl.inference.gpirl_fit.fit_gpirl` on the 8-direction discretisation
                   of the angle (:func:`birl.models.gpirl.discretise_angle_problem`)
 ``maxent``        :func:`birl.inference.lbfgs.fit_maxent`, same discretisation
@@ -37,8 +37,8 @@ The BIRL learned reward is the posterior mean over all chains and draws. ``birl-
 10,000 iterations, every 20th recorded) with the fixed lattice step of the first committed
 table; their chains often have not mixed (their worst-state R-hat is in each trial's
 diagnostics, and the reports mark such cells). ``birl-converged`` and ``birl-mc`` run until
-the convergence thresholds hold, and record whether they did. ``birl-nuts`` runs 4 chains of
-fixed length; its R-hat and ESS are recorded too. Speeds are measured in ``benchmarks/``.
+the convergence thresholds hold, and record whether they did; so does ``birl-nuts`` (its
+threshold R-hat ≤ 1.01, NUTS's). Speeds are measured in ``benchmarks/``.
 
 ``birl-gp`` uses the heuristic GP hyperparameters of each trial's features
 (:func:`birl.models.gp_prior.fit_gp_hyperparameters`: median length scales, ``σ_f = r_max / 2``,
@@ -179,27 +179,32 @@ def _birl(world, demos: Demonstrations, rng_key, config: BIRLConfig) -> TrialRes
 def _nuts(world, demos: Demonstrations, rng_key, config: NUTSConfig) -> TrialResult:
     """``birl-nuts``: NUTS on the BIRL posterior through the implicit derivative of ``Q*``.
 
-    4 chains × (500 warm-up + 1,000 draws) from over-dispersed starts (uniform on
-    ``[−2, 2]`` in the unconstrained space), the step size and a diagonal mass matrix adapted
-    in warm-up. The features are dropped from the lifted MDP, so the trials of a setting share
-    one compiled chain (its compilation is in the first trial's ``wall_time``).
+    4 chains from over-dispersed starts (uniform on ``[−2, 2]`` in the unconstrained space),
+    500 warm-up iterations (step size and a diagonal mass matrix adapted), then 500 draws,
+    extended from where they stopped (doubling, up to 4,000) until the worst split R-hat is
+    ≤ 1.01 and the least bulk ESS ≥ 400 (:func:`birl.inference.run_nuts_until_converged`);
+    the diagnostics record which happened. The features are dropped from the lifted MDP, so
+    the trials of a setting share one compiled chain (its compilation is in the first trial's
+    ``wall_time``).
 
-    The lengths were chosen on training seeds of settings 1, 4 and 5 (not the table's trial
-    seeds), ``α = 5``: worst split R-hat 1.003–1.004, minimum bulk ESS ≥ 1,465, no divergences
-    (the timings are in ``benchmarks/ess_nuts.py`` and the changelog).
+    The lengths were chosen on training seeds of settings 1 and 5 (root seed 12345, not the
+    table's), ``α = 5`` (the changelog gives the figures).
     """
-    from birl.inference.nuts import run_nuts
+    from birl.inference.nuts import run_nuts_until_converged
     from birl.reports.diagnostics import run_diagnostics
 
     start = time.perf_counter()
     alpha = METHODS["birl-exact"].config.alpha if config.alpha is None else config.alpha
     problem = world.problem.replace(features=None, info={})
-    run = run_nuts(
+    out = run_nuts_until_converged(
         problem,
         demos,
         rng_key=rng_key,
         num_warmup=config.num_warmup,
         num_samples=config.num_samples,
+        max_samples=config.max_samples,
+        rhat_max=config.rhat_max,
+        ess_min=config.ess_min,
         num_chains=config.num_chains,
         prior=config.prior,
         r_max=config.r_max,
@@ -208,6 +213,7 @@ def _nuts(world, demos: Demonstrations, rng_key, config: NUTSConfig) -> TrialRes
         max_tree_depth=config.max_tree_depth,
         chain_method="sequential",  # the runner's worker processes fill the cores
     )
+    run = out.run
     draws = np.asarray(run.reward, dtype=np.float64)
     diag = run_diagnostics({"reward": draws})
     stats = run.sample_stats
@@ -215,6 +221,8 @@ def _nuts(world, demos: Demonstrations, rng_key, config: NUTSConfig) -> TrialRes
         "rhat_max": diag["rhat_max"],
         "ess_bulk_min": diag["ess_bulk_min"],
         "ess_tail_min": diag["ess_tail_min"],
+        "converged": bool(out.converged),
+        "draws_per_chain": int(out.num_samples),
         "divergences": int(np.sum(stats["diverging"])),
         "mean_num_steps": float(np.mean(stats["num_steps"])),
         "acceptance_rate": float(np.mean(stats["accept_prob"])),

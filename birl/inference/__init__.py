@@ -7,6 +7,7 @@ TRPO optimiser, loaded on first use of a TRPO name.
 
 from birl.inference.convergence import ess_bulk, rank_normalised_rhat, summarise_convergence
 from birl.inference.nuts import (
+    ConvergedNUTSRun,
     NUTSAlgorithm,
     NUTSInfo,
     NUTSRun,
@@ -14,6 +15,7 @@ from birl.inference.nuts import (
     differentiable_q,
     nuts_model,
     run_nuts,
+    run_nuts_until_converged,
 )
 from birl.inference.policywalk import (
     KernelState,
@@ -50,6 +52,7 @@ __all__ = [
     "ShiftSolver",
     "SolveInfo",
     "build_nuts",
+    "ConvergedNUTSRun",
     "build_policywalk",
     "differentiable_q",
     "dual_averaging",
@@ -61,6 +64,7 @@ __all__ = [
     "rank_normalised_rhat",
     "random_walk_candidates",
     "run_nuts",
+    "run_nuts_until_converged",
     "summarise_convergence",
 ]
 

@@ -53,9 +53,15 @@ NUTS_SOLVERS = ("lu", "iterative")
 
 SWEEPS_PER_CHECK = 4
 """Sweeps of value iteration (and of the adjoint's Neumann iteration) between two convergence
-checks. On CPU a check (a reduction and the loop's condition) costs about as much as a sweep:
-checking every 4th sweep took the compiled log-likelihood gradient from 0.47 to 0.34 ms at 256
-states (Levine n = 16) and from 0.33 to 0.29 ms on thesis setting 5 (the changelog)."""
+checks on a sparse problem. On CPU a check (a reduction and the loop's condition) costs about
+as much as a sparse sweep: checking every 4th sweep took the compiled log-likelihood gradient
+from 0.53–0.57 to 0.39–0.45 ms at 256 states (Levine n = 16). A dense problem's sweep is a
+matrix product that dwarfs the check (no consistent gain on thesis setting 5), so a dense
+problem checks after every sweep, as before, and its draws are unchanged."""
+
+
+def _sweeps_per_check(problem: Problem) -> int:
+    return 1 if problem._dense else SWEEPS_PER_CHECK
 
 
 # --------------------------------------------------------------------------- linear algebra
@@ -136,9 +142,10 @@ def _value_iteration(problem: Problem, reward, rtol, max_iter):
     """``V ← max_k (R + γ T V)`` from ``V₀ = R / (1 − γ)`` until a sweep's change is below
     ``rtol · max|R| / (1 − γ)``; returns ``(V, Q = R + γ T V)``.
 
-    The loop runs :data:`SWEEPS_PER_CHECK` sweeps between convergence checks (the check, a
-    reduction and a loop condition, costs about as much as a sweep on CPU), so it may run up to
+    On a sparse problem the loop runs :data:`SWEEPS_PER_CHECK` sweeps between convergence
+    checks (a check costs about as much as a sweep on CPU), so it may run up to
     ``SWEEPS_PER_CHECK − 1`` sweeps past the first that met the tolerance (a closer ``V``)."""
+    every = _sweeps_per_check(problem)
     g = problem.gamma
     scale = jnp.max(jnp.abs(reward)) / (1.0 - g) + jnp.finfo(reward.dtype).tiny
     atol = rtol * scale
@@ -151,10 +158,10 @@ def _value_iteration(problem: Problem, reward, rtol, max_iter):
 
     def body(c):
         v, _, it = c
-        for _ in range(SWEEPS_PER_CHECK - 1):
+        for _ in range(every - 1):
             v = sweep(v)
         v_new = sweep(v)
-        return v_new, jnp.max(jnp.abs(v_new - v)), it + SWEEPS_PER_CHECK
+        return v_new, jnp.max(jnp.abs(v_new - v)), it + every
 
     v0 = reward / (1.0 - g)
     v, _, _ = lax.while_loop(cond, body, (v0, jnp.array(jnp.inf, reward.dtype), 0))
@@ -195,7 +202,8 @@ def _lu_forward(problem: Problem, reward, rtol, max_iter):
 
 def _neumann_adjoint(problem: Problem, policy, b, rtol, max_iter, inverse=None):
     """``w = (I − γ T_π)⁻ᵀ b`` by ``w ← b + γ T_πᵀ w`` until a sweep's change is below
-    ``rtol · max|w|`` (checked every :data:`SWEEPS_PER_CHECK` sweeps, as value iteration)."""
+    ``rtol · max|w|`` (checked as often as value iteration checks)."""
+    every = _sweeps_per_check(problem)
     rows = _policy_rows(problem, policy)
     g = problem.gamma
 
@@ -208,10 +216,10 @@ def _neumann_adjoint(problem: Problem, policy, b, rtol, max_iter, inverse=None):
 
     def body(c):
         w, _, it = c
-        for _ in range(SWEEPS_PER_CHECK - 1):
+        for _ in range(every - 1):
             w = sweep(w)
         w_new = sweep(w)
-        return w_new, jnp.max(jnp.abs(w_new - w)), it + SWEEPS_PER_CHECK
+        return w_new, jnp.max(jnp.abs(w_new - w)), it + every
 
     w, _, _ = lax.while_loop(cond, body, (b, jnp.array(jnp.inf, b.dtype), 0))
     return w

@@ -70,11 +70,15 @@ def diagnostics_summary(results: pd.DataFrame) -> pd.DataFrame:
     if birl.empty:
         return pd.DataFrame()
     grouped = birl.groupby(["method", "setting"], sort=False)
+    if "diag_solver_calls_per_1000" in birl.columns:  # NUTS makes no solver calls
+        calls = grouped["diag_solver_calls_per_1000"].mean()
+    else:
+        calls = pd.Series(np.nan, index=grouped.size().index)
     out = pd.DataFrame(
         {
             "trials": grouped.size(),
             "chains": grouped["mcmc_chains"].first().astype(int),
-            "draws": grouped["mcmc_draws"].first().astype(int),
+            "draws": grouped["mcmc_draws"].median().astype(int),  # NUTS runs vary
             "rhat_median (median)": grouped["mcmc_rhat_median"].median(),
             "rhat_max (median)": grouped["mcmc_rhat_max"].median(),
             "rhat_max (worst)": grouped["mcmc_rhat_max"].max(),
@@ -82,7 +86,7 @@ def diagnostics_summary(results: pd.DataFrame) -> pd.DataFrame:
             "ess_bulk_min (median)": grouped["mcmc_ess_bulk_min"].median(),
             "ess_tail_min (median)": grouped["mcmc_ess_tail_min"].median(),
             "acceptance_rate": grouped["diag_acceptance_rate"].mean(),
-            "solver_calls_per_1000": grouped["diag_solver_calls_per_1000"].mean(),
+            "solver_calls_per_1000": calls,
             "converged share": converged_shares(birl).reindex(grouped.size().index),
         }
     )

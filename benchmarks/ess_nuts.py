@@ -18,7 +18,7 @@ prints
 Usage::
 
     python benchmarks/ess_nuts.py [--problems levine16 thesis5] [--warmup 500] [--samples 1000]
-        [--chain-method parallel|sequential]
+        [--chain-method parallel|sequential] [--target-accept 0.8 0.65] [--reference]
 """
 
 from __future__ import annotations
@@ -85,6 +85,14 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, nargs="+", default=[1000])
     ap.add_argument("--chain-method", default="parallel", choices=["parallel", "sequential"])
     ap.add_argument(
+        "--target-accept",
+        type=float,
+        nargs="+",
+        default=[0.8, 0.65],
+        help="dual-averaging targets to run (0.8 is numpyro's and run_nuts's default)",
+    )
+    ap.add_argument("--max-tree-depth", type=int, default=10)
+    ap.add_argument(
         "--reference",
         action="store_true",
         help="also run the same chains as before this release (all on one core, a convergence "
@@ -109,23 +117,29 @@ def main(argv=None):
                 / costs[f"differentiable_q, every {every}th"]
             )
             print(f"  checking every {every}th sweep: {ratio:.2f}x faster")
-            run, diag = _nuts(problem, demos, seed, args, args.chain_method)
-            _print_run(args, run, diag, cores)
+            runs = {}
+            for target in args.target_accept:
+                runs[target] = _nuts(problem, demos, seed, args, args.chain_method, target)
+                print(f"  target acceptance {target}:")
+                _print_run(args, *runs[target], cores)
             if args.reference:
                 every = implicit_q.SWEEPS_PER_CHECK
                 implicit_q.SWEEPS_PER_CHECK = 1
                 try:
-                    ref, ref_diag = _nuts(problem, demos, seed, args, "sequential")
+                    target = args.target_accept[0]
+                    ref, ref_diag = _nuts(problem, demos, seed, args, "sequential", target)
                 finally:
                     implicit_q.SWEEPS_PER_CHECK = every
-                print("  reference (sequential chains, a check after every sweep):")
+                print(f"  reference (target acceptance {target}, sequential chains, a check after "
+                      "every sweep):")  # fmt: skip
                 _print_run(args, ref, ref_diag, 1)
+                run, diag = runs[target]
                 rate = diag["ess_bulk_min"] / run.sampling_time
                 ref_rate = ref_diag["ess_bulk_min"] / ref.sampling_time
                 print(f"  min-ESS/s against the reference: {rate / ref_rate:.2f}x")
 
 
-def _nuts(problem, demos, seed, args, chain_method):
+def _nuts(problem, demos, seed, args, chain_method, target):
     run = run_nuts(
         problem,
         demos,
@@ -135,6 +149,8 @@ def _nuts(problem, demos, seed, args, chain_method):
         num_chains=args.chains,
         alpha=args.alpha,
         chain_method=chain_method,
+        target_accept_prob=target,
+        max_tree_depth=args.max_tree_depth,
     )
     return run, run_diagnostics({"reward": run.reward})
 

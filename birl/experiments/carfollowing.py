@@ -27,8 +27,10 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import json
+import multiprocessing
 import time
 import warnings
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -57,6 +59,9 @@ from birl.domains.idm import (
     idm_controller,
 )
 from birl.experiments.driving import BIRL_METHODS, BIRLFit, DrivingBIRLConfig, fit_birl
+from birl.inference.converge import NotConvergedWarning
+
+_HOW_IT_RAN = ("progress", "nuts_chain_method")  # not saved: how a fit ran, not what it fitted
 
 __all__ = [
     "FIT_FORMAT",
@@ -204,8 +209,7 @@ def save_fit(fit: CarFollowingFit, fit_dir) -> Path:
         format=FIT_FORMAT,
         seed=fit.seed,
         config=_config_dict(fit.config),
-        birl_config=dataclasses.asdict(fit.birl_config)
-        | {"progress": None, "nuts_chain_method": None},  # how it ran, not what it fitted
+        birl_config=dataclasses.asdict(fit.birl_config) | dict.fromkeys(_HOW_IT_RAN),
         convergence=f.convergence,
         acceptance_rate=f.acceptance_rate,
         solver_calls=f.solver_calls,
@@ -249,8 +253,7 @@ def load_fit(fit_dir) -> CarFollowingFit:
     binning = Binning(names=tuple(b["names"]), edges=tuple(tuple(e) for e in b["edges"]),
                       limits=tuple(tuple(x) for x in b["limits"]))  # fmt: skip
     config = CarFollowingConfig(binning=binning, **cfg)
-    bcfg = {k: v for k, v in meta["birl_config"].items()
-            if k not in ("progress", "nuts_chain_method")}  # fmt: skip
+    bcfg = {k: v for k, v in meta["birl_config"].items() if k not in _HOW_IT_RAN}
     fields = {f.name for f in dataclasses.fields(IDMParams)}
     idm = IDMParams(**{k: v for k, v in meta["idm"].items() if k in fields})
     info = {k: v for k, v in meta["idm"].items() if k not in fields}
@@ -550,10 +553,8 @@ def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int
         raise ValueError(f"folds must be in [2, {len(ids)}] (the pairs); got {folds}")
     perm = np.random.default_rng(seed).permutation(len(ids))
     groups = np.array_split(perm, int(folds))
-    out = Path(out_dir)
+    out, workers, jobs = Path(out_dir), check_int("workers", workers), []
     out.mkdir(parents=True, exist_ok=True)
-    workers = check_int("workers", workers)
-    jobs = []
     for k, g in enumerate(groups):
         test_ids = {ids[i] for i in g}
         jobs.append(dict(out_dir=out / f"fold-{k}", train=df.loc[~df["pair_id"].isin(test_ids)],
@@ -564,18 +565,13 @@ def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int
         results = [run_carfollowing(**job) for job in jobs]
     else:
         for job in jobs:  # the worker processes fill the cores: no NUTS threads inside them
-            b = DrivingBIRLConfig() if job["birl"] is None else job["birl"]
-            job["birl"] = dataclasses.replace(b, nuts_chain_method="sequential")
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
+            job["birl"] = dataclasses.replace(job["birl"] or DrivingBIRLConfig(),
+                                              nuts_chain_method="sequential")  # fmt: skip
         # spawn, not fork: JAX's and XLA's threads do not survive a fork
         spawn = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=spawn) as pool:
             futures = [pool.submit(_run_fold, job) for job in jobs]
             results = [f.result() for f in futures]
-        from birl.inference.converge import NotConvergedWarning
-
         for k, res in enumerate(results):  # a worker's warnings do not reach this process
             c = res.fit.birl.convergence or {}
             if not c.get("converged", False):

@@ -384,7 +384,7 @@ def _fit_nuts(problem: Problem, demos: Demonstrations, rng_key, config: DrivingB
               label: str, gp):  # fmt: skip
     """NUTS for :func:`fit_birl` (``sampler="nuts"``): draws, stats, wall, convergence, …"""
     from birl.inference.converge import NotConvergedWarning
-    from birl.inference.nuts import run_nuts_until_converged
+    from birl.inference.nuts_converge import run_nuts_until_converged
 
     if config.progress:
         print(f"{label}: NUTS, {config.num_chains} chains × ({config.nuts_warmup} warm-up + "

@@ -190,7 +190,7 @@ def _nuts(world, demos: Demonstrations, rng_key, config: NUTSConfig) -> TrialRes
     The lengths were chosen on training seeds of settings 1 and 5 (root seed 12345, not the
     table's), ``α = 5`` (the changelog gives the figures).
     """
-    from birl.inference.nuts import run_nuts_until_converged
+    from birl.inference.nuts_converge import run_nuts_until_converged
     from birl.reports.diagnostics import run_diagnostics
 
     start = time.perf_counter()

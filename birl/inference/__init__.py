@@ -7,7 +7,6 @@ TRPO optimiser, loaded on first use of a TRPO name.
 
 from birl.inference.convergence import ess_bulk, rank_normalised_rhat, summarise_convergence
 from birl.inference.nuts import (
-    ConvergedNUTSRun,
     NUTSAlgorithm,
     NUTSInfo,
     NUTSRun,
@@ -15,8 +14,8 @@ from birl.inference.nuts import (
     differentiable_q,
     nuts_model,
     run_nuts,
-    run_nuts_until_converged,
 )
+from birl.inference.nuts_converge import ConvergedNUTSRun, run_nuts_until_converged
 from birl.inference.policywalk import (
     KernelState,
     PolicyWalk,

@@ -150,8 +150,8 @@ class BIRLConfig:
 class NUTSConfig:
     """NUTS settings of ``birl-nuts`` (:func:`birl.inference.run_nuts`).
 
-    Chosen on training seeds of thesis settings 1, 4 and 5 (not the table's trial seeds), see
-    :func:`_nuts`.
+    The lengths were chosen on training seeds of thesis settings 1 and 5 (root seed 12345, not
+    the table's trial seeds), see :func:`birl.experiments.methods._nuts`.
     """
 
     prior: str = "uniform"

@@ -282,5 +282,5 @@ def test_run_nuts_until_converged_doubles_to_the_cap_and_warns():
     centred = run_nuts_until_converged(problem, demos, num_samples=20, max_samples=20,
                                        centre=True, warn=False, **kw)  # fmt: skip
     assert centred.raw_summary.rhat_max != centred.summary.rhat_max
-    with pytest.raises(ValueError, match=r"max_samples \(10\) must be >= num_samples \(20\)"):
+    with pytest.raises(ValueError, match=r"max_samples \(10\) must be at least num_samples \(20\)"):
         run_nuts_until_converged(problem, demos, num_samples=20, max_samples=10, **kw)

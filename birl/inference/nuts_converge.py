@@ -44,12 +44,13 @@ class ConvergedNUTSRun(NamedTuple):
 
 
 def _checked_draws(run: NUTSRun, centre: bool) -> np.ndarray:
+    from birl.inference.converge import _draws_for_check  # lazily: it imports the package
+
     draws = np.asarray(run.reward, dtype=np.float64)
     if centre:
         draws = draws - draws.mean(-1, keepdims=True)
-    if "alpha" in run.samples:
-        draws = np.concatenate([draws, np.asarray(run.samples["alpha"], np.float64)[..., None]], -1)
-    return draws
+    alpha = run.samples.get("alpha")
+    return _draws_for_check(draws, None if alpha is None else np.asarray(alpha, np.float64))
 
 
 def _join(parts: list[NUTSRun]) -> NUTSRun:
@@ -113,16 +114,14 @@ def run_nuts_until_converged(
     >>> out.converged, out.run.reward.shape[1] == out.num_samples
     (True, True)
     """
-    from birl.inference.converge import NotConvergedWarning
+    from birl.inference.converge import NotConvergedWarning, _round_sizes
     from birl.inference.convergence import summarise_convergence
 
-    for name, v, low in (("num_samples", num_samples, 4), ("max_samples", max_samples, 4)):
-        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < low:
-            raise ValueError(f"{name} must be an integer >= {low}; got {v!r}")
-    if max_samples < num_samples:
-        raise ValueError(f"max_samples ({max_samples}) must be >= num_samples ({num_samples})")
+    num_warmup, num_samples, max_samples, _, _ = _round_sizes(
+        num_warmup, num_samples, max_samples, nuts_kwargs.get("num_chains", 4), 1
+    )
     run = run_nuts(problem, demos, rng_key=rng_key, num_warmup=num_warmup,
-                   num_samples=int(num_samples), **nuts_kwargs)  # fmt: skip
+                   num_samples=num_samples, **nuts_kwargs)  # fmt: skip
     parts, history = [run], []
     while True:
         joined = _join(parts)
@@ -132,7 +131,7 @@ def run_nuts_until_converged(
         history.append((done, summary.rhat_max, summary.ess_bulk_min))
         if callback is not None:
             callback(done, summary)
-        more = min(done, int(max_samples) - done)
+        more = min(done, max_samples - done)
         if summary.converged or more <= 0:
             break
         run = run_nuts(problem, demos, rng_key=rng_key, num_warmup=num_warmup,

@@ -22,7 +22,23 @@ import numpyro.distributions as dist
 from jax import lax
 from numpyro.distributions import constraints
 
+from birl.inference._threefry import (
+    coin_from,
+    key_from,
+    key_words,
+    normal_from,
+    randint_from,
+    step_words,
+    uniform_from,
+)
 from birl.inference.solvers.protocol import ShiftSolver
+
+# The words of a step's one hash call (after the solver's key), two per draw.
+_WORD_NAMES = ("state", "sign", "accept", "redraw", "pick", "shift", "shift_accept", "alpha",
+               "alpha_accept")  # fmt: skip
+_WORD_OFFSETS = tuple(range(0, 2 * len(_WORD_NAMES), 2))
+_STEP_WORDS = 2 * len(_WORD_NAMES)
+
 
 ALPHA_TARGET_ACCEPT = 0.44
 """Acceptance rate the ``log α`` random walk adapts to during warm-up."""
@@ -332,8 +348,12 @@ def policywalk_kernel(
     reward site out, and the prior term comes from ``state.prior`` by
     :func:`gaussian_prior_delta` in O(S).
     """
-    keys = jax.random.split(rng_key, 8)
-    k_state, k_sign, k_acc, k_solver, k_alpha, k_alpha_acc, k_redraw, k_pick = keys
+    # All the step's numbers from one hash call (see birl.inference._threefry): the solver's
+    # key, then two words per uniform/integer/normal draw and one per coin.
+    kw = key_words(rng_key)
+    words = step_words(rng_key, kw + _STEP_WORDS)
+    k_solver = key_from(words[:kw], rng_key)
+    w = dict(zip(_WORD_NAMES, (words[kw + i : kw + i + 2] for i in _WORD_OFFSETS), strict=True))
     n = problem.num_states
     reward = state.z["reward"]
     alpha = state.z.get("alpha")
@@ -343,8 +363,8 @@ def policywalk_kernel(
     # A fixed step moves on its lattice from the start (never ±δ on floats: they drift).
     adapting = warm if state.adaptation is not None else jnp.array(False)
 
-    j = jax.random.randint(k_state, (), 0, n)
-    sign = jnp.where(jax.random.bernoulli(k_sign), 1, -1).astype(jnp.int32)
+    j = randint_from(w["state"], n)
+    sign = jnp.where(coin_from(w["sign"][0]), 1, -1).astype(jnp.int32)
     d_j = state.steps[j]
     candidate = reward[j] + sign.astype(dtype) * d_j
     slack = jnp.where(adapting, jnp.zeros((), dtype), 1e-4 * d_j)  # float rounding of δ·k
@@ -356,8 +376,8 @@ def policywalk_kernel(
         # The redraw: R_j uniform over the box (its lattice points after warm-up), a
         # proposal independent of R_j and so symmetric; mixed with the ±δ move.
         bounded = jnp.isfinite(state.lower)
-        redraw = bounded & (jax.random.uniform(k_redraw, dtype=dtype) < redraw_prob)
-        u = jax.random.uniform(k_pick, dtype=dtype)
+        redraw = bounded & (uniform_from(w["redraw"], dtype) < redraw_prob)
+        u = uniform_from(w["pick"], dtype)
         lo_j = jnp.ceil(jnp.where(bounded, state.lower, 0.0) / d_j - 1e-4)
         hi_j = jnp.floor(jnp.where(bounded, state.upper, 0.0) / d_j + 1e-4)
         k_new = jnp.clip(jnp.floor(lo_j + u * (hi_j - lo_j + 1.0)), lo_j, hi_j)
@@ -381,7 +401,7 @@ def policywalk_kernel(
         lp = new_log_prior + jnp.asarray(log_density_fn(new_reward, q, alpha), dtype)
     accept_prob = jnp.where(in_box, jnp.minimum(1.0, jnp.exp(lp - state.lp)), 0.0)
     accept_prob = jnp.where(jnp.isnan(accept_prob), 0.0, accept_prob).astype(dtype)
-    accept = jax.random.uniform(k_acc, dtype=dtype) < accept_prob
+    accept = uniform_from(w["accept"], dtype) < accept_prob
     sstate = solver.commit(problem, state.solver_state, prop, new_reward, accept)
     called = jnp.asarray(sinfo.solver_called) & in_box
     lattice = jnp.where(accept, lattice, state.lattice)
@@ -404,9 +424,7 @@ def policywalk_kernel(
     # kernel composed with the coordinate move: the target is unchanged.
     if shift_move and isinstance(solver, ShiftSolver) and gaussian is None and not per_state:
         shift = solver.shift
-        k_shift, k_shift_acc = jax.random.split(k_alpha)
-        k_alpha = jax.random.fold_in(k_alpha, 1)
-        s_sign = jnp.where(jax.random.bernoulli(k_shift), 1, -1).astype(jnp.int32)
+        s_sign = jnp.where(coin_from(w["shift"][0]), 1, -1).astype(jnp.int32)
         d = state.steps[0]
         s_lat = lattice + s_sign
         s_reward = jnp.where(
@@ -421,7 +439,7 @@ def policywalk_kernel(
         s_q = solver.q_values(problem, s_state, s_reward)
         s_lp = jnp.asarray(log_density_fn(s_reward, s_q, alpha), dtype)
         s_prob = jnp.where(s_in, jnp.minimum(1.0, jnp.exp(s_lp - lp)), 0.0)
-        s_take = jax.random.uniform(k_shift_acc, dtype=dtype) < s_prob
+        s_take = uniform_from(w["shift_accept"], dtype) < s_prob
         # Applied again with c = 0 when rejected: no select over the solver's (S, S) cache.
         sstate = shift(problem, sstate, jnp.where(s_take, s_c, jnp.zeros((), dtype)))
         lattice = jnp.where(s_take, s_lat, lattice)
@@ -434,14 +452,14 @@ def policywalk_kernel(
     if alpha is not None:
         q_now = solver.q_values(problem, sstate, reward)
         log_a = jnp.log(alpha)
-        log_a_new = log_a + alpha_step * jax.random.normal(k_alpha, dtype=dtype)
+        log_a_new = log_a + alpha_step * normal_from(w["alpha"], dtype)
         a_new = jnp.exp(log_a_new)
         rest = jnp.asarray(log_density_fn(reward, q_now, a_new), dtype)
         lp_a = rest if gaussian is None else prior.log_prior + rest
         alpha_accept_prob = jnp.minimum(1.0, jnp.exp(lp_a - lp + log_a_new - log_a))
         alpha_accept_prob = jnp.where(jnp.isnan(alpha_accept_prob), 0.0, alpha_accept_prob)
         alpha_accept_prob = alpha_accept_prob.astype(dtype)
-        take = jax.random.uniform(k_alpha_acc, dtype=dtype) < alpha_accept_prob
+        take = uniform_from(w["alpha_accept"], dtype) < alpha_accept_prob
         alpha = jnp.where(take, a_new, alpha)
         lp = jnp.where(take, lp_a, lp)
         _, a_update, _ = dual_averaging(ALPHA_TARGET_ACCEPT)

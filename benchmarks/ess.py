@@ -7,7 +7,7 @@ before adaptation, and the step adapted during warm-up (target acceptance 0.3, w
 move and the redraw move). Prints proposals/s, the minimum bulk ESS over states and min-ESS
 per second of one core, and the ratio tuned / fixed measured in the same process.
 
-    python benchmarks/ess.py [--samples 100000]
+    python benchmarks/ess.py [--samples 100000] [--variants fixed tuned per-state]
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from birl.inference.convergence import ess_bulk, rank_normalised_rhat  # noqa: E
 from birl.models import birl_model  # noqa: E402
 
 BLOCK = 500  # recorded draws per compiled block
+VARIANTS = {"fixed": False, "tuned": True, "per-state": "per_state"}
 
 
 def measure(problem, demos, *, step, adapt, warmup, samples, thinning, r_max, alpha, key=0):
@@ -37,7 +38,7 @@ def measure(problem, demos, *, step, adapt, warmup, samples, thinning, r_max, al
         adapt_step_size=adapt,
         # "fixed" is the kernel before adaptation: ±δ moves only, no redraw, no shift.
         redraw_prob=0.5 if adapt else 0.0,
-        shift_move=adapt,
+        shift_move=adapt is True,  # per-state steps have no shift move
         checkpoint_every=BLOCK,
         prior="uniform",
         r_max=r_max,
@@ -84,6 +85,14 @@ def main():
     ap.add_argument("--samples", type=int, default=100_000, help="iterations per chain")
     ap.add_argument("--warmup", type=int, default=10_000)
     ap.add_argument("--max-states", type=int, default=10_000, help="skip larger problems")
+    ap.add_argument(
+        "--variants",
+        nargs="+",
+        default=["fixed", "tuned"],
+        choices=list(VARIANTS),
+        help="kernels to run: fixed (the step before adaptation, ±δ only), tuned (one adapted "
+        "step, redraw and shift moves), per-state (one adapted step per state, redraw move)",
+    )
     args = ap.parse_args()
     cases = []
     w = objectworld.levine(n=16, determinism=0.7, seed=0)
@@ -101,7 +110,8 @@ def main():
             continue
         problem = problem.replace(features=None, info={})
         out = {}
-        for label, adapt in (("fixed", False), ("tuned", True)):
+        for label in args.variants:
+            adapt = VARIANTS[label]
             out[label] = measure(
                 problem,
                 demos,
@@ -120,8 +130,12 @@ def main():
                 f"| {r['ess_per_s']:8.2f} min-ESS/s | worst R-hat {r['rhat_max']:.3f}",
                 flush=True,
             )
-        ratio = out["tuned"]["ess_per_s"] / max(out["fixed"]["ess_per_s"], 1e-12)
-        print(f"{name:32s} tuned / fixed min-ESS/s: {ratio:.1f}x", flush=True)
+        if "fixed" not in out:
+            continue
+        for label in out:
+            if label != "fixed":
+                ratio = out[label]["ess_per_s"] / max(out["fixed"]["ess_per_s"], 1e-12)
+                print(f"{name:32s} {label} / fixed min-ESS/s: {ratio:.1f}x", flush=True)
 
 
 if __name__ == "__main__":

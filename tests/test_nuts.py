@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from numpyro.infer.util import log_density
 
-from birl.inference import differentiable_q, nuts_model, run_nuts
+from birl.inference import differentiable_q, implicit_q, nuts_model, run_nuts
 from birl.inference.nuts import expect_transpose
 from birl.models import ActionSpace, Demonstrations, Problem, birl_model, optimal_q
 from birl.reports.diagnostics import run_diagnostics
@@ -37,16 +37,31 @@ def _random_problem(rng, num_states, num_actions, *, sparse=False, continuous=Fa
 
 CASES = [
     ("dense", dict(num_states=5, num_actions=3)),
+    # S ≤ 32·U: T_π as dense rows, modified policy iteration forward
     ("sparse", dict(num_states=20, num_actions=3, sparse=True)),
+    # S > 32·U: T_π through the neighbour table, value iteration forward
+    ("sparse-gather", dict(num_states=150, num_actions=3, sparse=True)),
     ("continuous", dict(num_states=6, num_actions=5, continuous=True)),
 ]
 
 
-@pytest.mark.parametrize("solver", ["iterative", "lu"])
-@pytest.mark.parametrize("name,kw", CASES, ids=[c[0] for c in CASES])
+# The LU solver does not read T_π through the neighbour table: "sparse-gather" (150 states,
+# slow to finite-difference through 150 LU solves) runs the iterative solver only.
+DERIVATIVE_CASES = [
+    (name, kw, solver)
+    for name, kw in CASES
+    for solver in ("iterative", "lu")
+    if not (name == "sparse-gather" and solver == "lu")
+]
+
+
+@pytest.mark.parametrize(
+    "name,kw,solver", DERIVATIVE_CASES, ids=[f"{c[0]}-{c[2]}" for c in DERIVATIVE_CASES]
+)
 def test_custom_derivative_matches_autodiff_and_finite_differences(x64, rng, name, kw, solver):
     problem = _random_problem(rng, **kw)
-    assert problem._dense == (name != "sparse")
+    assert problem._dense == (not name.startswith("sparse"))
+    assert implicit_q._dense_policy_rows(problem) == (name == "sparse")
     r = jnp.asarray(rng.uniform(-1, 1, problem.num_states))
     ct = jnp.asarray(rng.normal(size=(problem.num_states, problem.num_actions)))
 

@@ -24,6 +24,12 @@ runs policy iteration from scratch or differentiates through a solver's iteratio
   iteration ``w ← γ c + γ T_πᵀ w``, a contraction since ``T_π`` is row-stochastic, O(S·U) a
   sweep; ``T_πᵀ w`` is a gather through the inverted neighbour table (a scatter-add over
   ``Problem.neighbours`` when that table is traced).
+  On a sparse problem whose states have many successors (``S ≤ 32·U``, e.g. the on-ramp
+  merge: 625 states, U = 86) ``T_π`` is read as dense rows instead (a gather costs more than
+  a dense product there), and the forward pass is modified policy iteration: each full sweep
+  is followed by :data:`EVALUATION_SWEEPS` dense sweeps of the greedy policy's evaluation.
+  At the merge's 625 states this took the compiled log-likelihood gradient from 43–44 ms to
+  27–29 ms.
 * ``solver="lu"``: value iteration, then one exact policy evaluation of the greedy policy
   with an LU factorisation of ``I − γ T_π`` (policy-iteration steps follow if the greedy
   policy can still be improved), whose factors solve the adjoint system
@@ -46,7 +52,7 @@ from jax.scipy.linalg import lu_factor, lu_solve
 from birl.models.mdp import improvement_tolerance
 from birl.models.problem import Problem
 
-__all__ = ["NUTS_SOLVERS", "differentiable_q", "expect_transpose"]
+__all__ = ["EVALUATION_SWEEPS", "NUTS_SOLVERS", "differentiable_q", "expect_transpose"]
 
 NUTS_SOLVERS = ("lu", "iterative")
 """The forward/adjoint solvers of :func:`differentiable_q`."""
@@ -58,6 +64,32 @@ as much as a sparse sweep: checking every 4th sweep took the compiled log-likeli
 from 0.53–0.57 to 0.39–0.45 ms at 256 states (Levine n = 16). A dense problem's sweep is a
 matrix product that dwarfs the check (no consistent gain on thesis setting 5), so a dense
 problem checks after every sweep, as before, and its draws are unchanged."""
+
+
+EVALUATION_SWEEPS = 8
+"""On a sparse problem with many successors per state (:func:`_dense_policy_rows`), the
+forward pass is modified policy iteration: each full Bellman sweep (O(S·K·U), the max over
+the K actions) is followed by this many sweeps of the greedy policy's evaluation
+``V ← R + γ T_π V`` with ``T_π``'s rows dense (one (S, S) matrix–vector product), each as
+much of a contraction as a full sweep. From the pessimistic start ``V₀ = min(R)/(1 − γ)``
+(``B V₀ ≥ V₀``) the iterates rise monotonically to ``V*`` (Puterman 1994, §6.5), and the loop
+stops on value iteration's test: a full sweep's change (the Bellman residual) below the
+tolerance. ``0`` is plain value iteration."""
+
+DENSE_ROWS_PER_SUCCESSOR = 32
+"""A sparse problem whose states have many successors (``S ≤ 32·U``, and ``S ≤ 4096``) reads
+``T_π`` as dense rows of ``Problem.transition`` in the policy's evaluation and in the adjoint
+solve: on the CPU a gather through the neighbour table costs about 4 ns an entry, a dense
+product about 0.1 ns a multiply-add. At 625 states with U = 86 (the on-ramp merge) a
+``T_πᵀ w`` took 0.24 ms by gather. Problems with few successors (Object-World, U = 5) keep
+the gathers, value iteration and their draws."""
+
+
+def _dense_policy_rows(problem: Problem) -> bool:
+    if problem._dense:
+        return False
+    n, width = problem.neighbours.shape
+    return n <= DENSE_ROWS_PER_SUCCESSOR * width and n <= 4096
 
 
 def _sweeps_per_check(problem: Problem) -> int:
@@ -113,7 +145,7 @@ def _inverse_neighbours(problem: Problem):
 def _policy_rows(problem: Problem, policy):
     """``T_π`` as (S, S) dense rows, or as (S, U) rows over ``neighbours`` on a sparse problem."""
     s = jnp.arange(problem.num_states)
-    if problem._dense:
+    if problem._dense or _dense_policy_rows(problem):
         return problem.transition[s, policy]
     return problem.local_transition[s, policy]
 
@@ -122,6 +154,8 @@ def _policy_matvec_t(problem: Problem, rows, w, inverse=None):
     """``T_πᵀ w`` from :func:`_policy_rows` (a gather through ``inverse``, else a scatter-add)."""
     if problem._dense:
         return rows.T @ w
+    if _dense_policy_rows(problem):
+        return w @ rows  # Σ_s w[s] T_π[s, :], no transposed copy of T_π inside the loop
     if inverse is None:
         return jnp.zeros_like(w).at[problem.neighbours].add(rows * w[:, None])
     contrib = jnp.concatenate([(rows * w[:, None]).reshape(-1), jnp.zeros(1, w.dtype)])
@@ -163,7 +197,32 @@ def _value_iteration(problem: Problem, reward, rtol, max_iter):
         v_new = sweep(v)
         return v_new, jnp.max(jnp.abs(v_new - v)), it + every
 
+    if _dense_policy_rows(problem) and EVALUATION_SWEEPS > 0:
+        return _modified_policy_iteration(problem, reward, atol, max_iter)
     v0 = reward / (1.0 - g)
+    v, _, _ = lax.while_loop(cond, body, (v0, jnp.array(jnp.inf, reward.dtype), 0))
+    return v, problem.q_values(reward, v)
+
+
+def _modified_policy_iteration(problem: Problem, reward, atol, max_iter):
+    """Forward pass of a sparse problem with many successors: a full sweep, then
+    :data:`EVALUATION_SWEEPS` dense sweeps of the greedy policy's evaluation, until a full
+    sweep changes ``V`` by at most ``atol``. Returns ``(V, Q = R + γ T V)``."""
+    g = problem.gamma
+    s = jnp.arange(problem.num_states)
+
+    def cond(c):
+        return (c[1] > atol) & (c[2] < max_iter)
+
+    def body(c):
+        v, _, it = c
+        q = _q_values(problem, reward, v)
+        v_new = jnp.max(q, axis=1)
+        rows = problem.transition[s, jnp.argmax(q, axis=1)]  # T_π, (S, S)
+        w = lax.fori_loop(0, EVALUATION_SWEEPS, lambda _, w: reward + g * (rows @ w), v_new)
+        return w, jnp.max(jnp.abs(v_new - v)), it + 1 + EVALUATION_SWEEPS
+
+    v0 = jnp.full_like(reward, jnp.min(reward) / (1.0 - g))
     v, _, _ = lax.while_loop(cond, body, (v0, jnp.array(jnp.inf, reward.dtype), 0))
     return v, problem.q_values(reward, v)
 
@@ -293,7 +352,8 @@ def differentiable_q(problem: Problem, reward, *, solver: str = "iterative", tol
             return (jnp.sum(ct, axis=1) + w,)
 
     else:
-        inverse = None if problem._dense else _inverse_neighbours(problem)
+        gathers = not (problem._dense or _dense_policy_rows(problem))
+        inverse = _inverse_neighbours(problem) if gathers else None
 
         def fwd(r):
             _, q = _value_iteration(problem, r, rtol, max_iter)

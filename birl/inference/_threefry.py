@@ -3,12 +3,11 @@
 JAX lowers its Threefry-2x32 hash on the CPU as a rolled loop (5 iterations of 4 rounds),
 to keep compilation short; everywhere else it unrolls the 20 rounds. A PolicyWalk step draws
 about a dozen tiny random numbers (the key split, the state, the sign, the redraw, the
-accept test, the shift move), and under XLA's CPU runtime each iteration of each of those
-loops is several separately dispatched thunks: at 256 states the rolled hash costs about a
-third of a ±δ step. :func:`unrolled_threefry` lowers the hash unrolled (the same arithmetic,
-so the same bits: the draws do not change) for the programs compiled in its scope, at the
-price of 0.5–2 s more compilation of a chain (``benchmarks/policywalk.py`` reports both
-lowerings' step rates and compile times).
+accept test, the shift move), and under XLA's CPU runtime each iteration of each rolled loop
+is several separately dispatched thunks: when a step made one hash call per number, the
+rolled hash cost about a third of a ±δ step at 256 states. :func:`unrolled_threefry` lowers
+the hash unrolled (the same arithmetic, so the same bits) for the programs compiled in its
+scope (``benchmarks/policywalk.py`` reports both lowerings' step rates and compile times).
 
 The rule is switched per thread, by a flag read when JAX lowers a program, so programs
 compiled elsewhere (the user's own, other threads) keep JAX's default. It uses JAX's private

@@ -36,7 +36,6 @@ from birl.inference.solvers.protocol import ShiftSolver
 # The words of a step's one hash call (after the solver's key), two per draw.
 _WORD_NAMES = ("state", "sign", "accept", "redraw", "pick", "shift", "shift_accept", "alpha",
                "alpha_accept")  # fmt: skip
-_WORD_OFFSETS = tuple(range(0, 2 * len(_WORD_NAMES), 2))
 _STEP_WORDS = 2 * len(_WORD_NAMES)
 
 
@@ -353,7 +352,7 @@ def policywalk_kernel(
     kw = key_words(rng_key)
     words = step_words(rng_key, kw + _STEP_WORDS)
     k_solver = key_from(words[:kw], rng_key)
-    w = dict(zip(_WORD_NAMES, (words[kw + i : kw + i + 2] for i in _WORD_OFFSETS), strict=True))
+    w = {name: words[kw + 2 * i : kw + 2 * i + 2] for i, name in enumerate(_WORD_NAMES)}
     n = problem.num_states
     reward = state.z["reward"]
     alpha = state.z.get("alpha")

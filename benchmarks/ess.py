@@ -7,7 +7,12 @@ before adaptation, and the step adapted during warm-up (target acceptance 0.3, w
 move and the redraw move). Prints proposals/s, the minimum bulk ESS over states and min-ESS
 per second of one core, and the ratio tuned / fixed measured in the same process.
 
-    python benchmarks/ess.py [--samples 100000] [--variants fixed tuned per-state]
+    python benchmarks/ess.py [--samples 1000000] [--variants fixed tuned per-state]
+
+A million iterations per chain by default: at 100,000 the Levine chains (256 states, box ±10)
+are far shorter than their autocorrelation time and the ratio is noise (0.9–1.4× measured).
+About 10 minutes for the two problems up to 256 states (``--max-states 300``), about 25 with
+the 625-state one.
 """
 
 from __future__ import annotations
@@ -82,8 +87,10 @@ def measure(problem, demos, *, step, adapt, warmup, samples, thinning, r_max, al
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--samples", type=int, default=100_000, help="iterations per chain")
-    ap.add_argument("--warmup", type=int, default=10_000)
+    ap.add_argument(
+        "--samples", type=int, default=1_000_000, help="iterations per chain after warm-up"
+    )
+    ap.add_argument("--warmup", type=int, default=20_000)
     ap.add_argument("--max-states", type=int, default=10_000, help="skip larger problems")
     ap.add_argument(
         "--variants",

@@ -11,6 +11,7 @@ import pytest
 from _chains import tabular_instance
 from numpyro.infer import MCMC
 
+from birl.domains import objectworld
 from birl.inference import ExactSolver, PolicyWalk
 from birl.inference.converge import NotConvergedWarning, run_until_converged
 from birl.inference.convergence import ess_bulk, rank_normalised_rhat, summarise_convergence
@@ -66,6 +67,34 @@ def test_adaptation_reaches_the_target_then_samples_with_a_fixed_lattice_step():
         k = r[c] / step[c, 0]
         np.testing.assert_allclose(k, np.round(k), atol=1e-3)  # on the frozen lattice
     assert np.all(np.abs(r) <= 1.0 + 1e-6)
+
+
+@pytest.mark.parametrize("prior", ["uniform", "gaussian-gp"])
+def test_end_of_warmup_snap_leaves_a_state_solved_from_scratch(prior):
+    """The last warm-up iteration moves every coordinate onto the frozen lattice through the
+    step's own propose/commit: after it the solver's policy, values and ``lp`` are those of
+    the snapped reward computed from scratch (a wrong incremental update would show here)."""
+    from numpyro.infer.util import log_density
+
+    w = objectworld.levine(n=6, determinism=0.7, seed=2)
+    demos = w.demonstrations(jax.random.key(3), num_trajectories=6, length=6)
+    problem = w.problem
+    kw = dict(alpha=5.0, r_max=1.0)
+    if prior != "uniform":
+        kw = dict(alpha=5.0, prior="gp")
+    kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.3)
+    mcmc = MCMC(kernel, num_warmup=400, num_samples=1, progress_bar=False)
+    mcmc.run(jax.random.key(0), problem, demos, **kw)
+    st = mcmc.last_state.state
+    reward = np.asarray(st.z["reward"])
+    steps = np.asarray(st.steps)
+    np.testing.assert_allclose(reward, steps * np.asarray(st.lattice), atol=1e-5)
+    fresh = ExactSolver().init(problem, jnp.asarray(reward))
+    np.testing.assert_array_equal(np.asarray(st.solver_state.policy), np.asarray(fresh.policy))
+    np.testing.assert_allclose(st.solver_state.value, fresh.value, atol=2e-4)
+    np.testing.assert_allclose(st.solver_state.inverse, fresh.inverse, atol=2e-4)
+    lp, _ = log_density(birl_model, (problem, demos), kw, {"reward": jnp.asarray(reward)})
+    np.testing.assert_allclose(float(st.lp), float(lp), rtol=1e-4, atol=1e-3)
 
 
 @pytest.mark.slow

@@ -121,8 +121,9 @@ class PolicyWalk(MCMCKernel):
     (``R_j ± δ_t``, a move out of the box rejected) while ``δ_t`` adapts; these iterations are
     discarded and carry no guarantee. On the last warm-up iteration ``δ`` is frozen at its
     dual-averaged value and the reward is snapped to the lattice ``δ·ℤ^S`` ∩ box (an adapted
-    ``δ`` need not divide the box: its ends may then lie between lattice points; the solver
-    follows, one coordinate at a time, and ``lp`` is recomputed). From then on
+    ``δ`` need not divide the box: its ends may then lie between lattice points; that
+    iteration makes no proposal: the solver follows one coordinate at a time, each a forced
+    move through the step's own ``propose``/``commit``, and ``lp`` follows). From then on
     the kernel is a fixed Metropolis–Hastings kernel on the lattice: the proposal (a uniform
     state, ±δ with probability ½ each) is symmetric, so accepting with
     ``min(1, p(R̃ | D) / p(R | D))`` satisfies detailed balance with respect to the posterior

@@ -359,8 +359,16 @@ def policywalk_kernel(
     gaussian = state.gaussian
     dtype = reward.dtype
     warm = state.i < state.num_warmup
-    # A fixed step moves on its lattice from the start (never ±δ on floats: they drift).
-    adapting = warm if state.adaptation is not None else jnp.array(False)
+    steps, adaptation = state.steps, state.adaptation
+    if adaptation is not None:
+        # The last warm-up iteration snaps the chain onto the frozen lattice (no proposal).
+        snapping = state.i + 1 == state.num_warmup
+        adapting = warm & ~snapping
+        frozen = jnp.broadcast_to(jnp.exp(adaptation.log_step_avg), (n,)).astype(dtype)
+        steps = jnp.where(snapping, jnp.minimum(frozen, state.max_step), steps)
+    else:
+        # A fixed step moves on its lattice from the start (never ±δ on floats: they drift).
+        snapping = adapting = jnp.array(False)
 
     j = randint_from(w["state"], n)
     sign = jnp.where(coin_from(w["sign"][0]), 1, -1).astype(jnp.int32)
@@ -388,32 +396,62 @@ def policywalk_kernel(
         redraw = jnp.array(False)
     on_lattice = reward.at[j].set(state.steps[j] * lattice[j].astype(dtype))
     continuous = reward.at[j].set(continuous_j)
-    new_reward = jnp.where(adapting, continuous, on_lattice)
-    delta = new_reward[j] - reward[j]
+    proposed = jnp.where(adapting, continuous, on_lattice)
+    u_accept = uniform_from(w["accept"], dtype)
 
-    prop, q, sinfo = solver.propose(problem, state.solver_state, new_reward, j, delta, k_solver)
-    if gaussian is None:
-        lp = jnp.asarray(log_density_fn(new_reward, q, alpha), dtype)
+    def move(m, carry):
+        """One Metropolis–Hastings move through the solver: the coordinate proposal, or,
+        when snapping, the forced move of ``R_m`` onto the frozen lattice."""
+        sst, cur, lp0, prior, *_ = carry
+        if adaptation is None:
+            jm, new = j, proposed
+        else:
+            jm = jnp.where(snapping, m, j)
+            new = jnp.where(snapping, cur.at[m].set(snap_target[m]), proposed)
+        d = new[jm] - cur[jm]
+        prop, q, sinfo = solver.propose(problem, sst, new, jm, d, k_solver)
+        lp_new = jnp.asarray(log_density_fn(new, q, alpha), dtype)
+        if gaussian is not None:
+            new_log_prior = prior.log_prior + gaussian_prior_delta(
+                prior.u[jm], gaussian.precision[jm, jm], d
+            )
+            lp_new = new_log_prior + lp_new
+        a_prob = jnp.where(in_box, jnp.minimum(1.0, jnp.exp(lp_new - lp0)), 0.0)
+        a_prob = jnp.where(jnp.isnan(a_prob), 0.0, a_prob).astype(dtype)
+        acc = snapping | (u_accept < a_prob)
+        sst = solver.commit(problem, sst, prop, new, acc)
+        if gaussian is not None:
+            # P is symmetric: its row j (contiguous) is the column P[:, j]. O(S).
+            rho = jnp.where(acc, d, jnp.zeros((), dtype))
+            prior = GaussianPriorState(
+                u=prior.u + rho * gaussian.precision[jm],
+                log_prior=jnp.where(acc, new_log_prior, prior.log_prior),
+            )
+        called = carry[6] | (jnp.asarray(sinfo.solver_called) & (in_box | snapping))
+        switches = carry[7] + jnp.asarray(sinfo.num_switches, jnp.int32)
+        cur, lp0 = jnp.where(acc, new, cur), jnp.where(acc, lp_new, lp0)
+        return sst, cur, lp0, prior, a_prob, acc, called, switches
+
+    carry = (state.solver_state, reward, state.lp, state.prior, jnp.zeros((), dtype),
+             jnp.array(False), jnp.array(False), jnp.zeros((), jnp.int32))  # fmt: skip
+    if adaptation is None:
+        carry = move(0, carry)
     else:
-        d_prior = gaussian_prior_delta(state.prior.u[j], gaussian.precision[j, j], delta)
-        new_log_prior = state.prior.log_prior + d_prior
-        lp = new_log_prior + jnp.asarray(log_density_fn(new_reward, q, alpha), dtype)
-    accept_prob = jnp.where(in_box, jnp.minimum(1.0, jnp.exp(lp - state.lp)), 0.0)
-    accept_prob = jnp.where(jnp.isnan(accept_prob), 0.0, accept_prob).astype(dtype)
-    accept = uniform_from(w["accept"], dtype) < accept_prob
-    sstate = solver.commit(problem, state.solver_state, prop, new_reward, accept)
-    called = jnp.asarray(sinfo.solver_called) & in_box
+        # The snap's targets: the reward rounded onto the frozen lattice inside the box.
+        bounded = jnp.isfinite(state.lower)
+        big = jnp.asarray(2**30, dtype)
+        lo = jnp.where(bounded, jnp.ceil(state.lower / steps - 1e-4), -big)
+        hi = jnp.where(bounded, jnp.floor(state.upper / steps + 1e-4), big)
+        snap_lattice = jnp.clip(jnp.round(reward / steps), lo, hi).astype(jnp.int32)
+        snap_target = steps * snap_lattice.astype(dtype)
+        # One move, or n when snapping: the solver's propose/commit compiled once.
+        carry = lax.fori_loop(0, jnp.where(snapping, n, 1), move, carry)
+    sstate, reward, lp, prior, accept_prob, accept, called, switches = carry
+    delta = jnp.where(snapping, jnp.zeros((), dtype), proposed[j] - state.z["reward"][j])
     lattice = jnp.where(accept, lattice, state.lattice)
-    reward = jnp.where(accept, new_reward, reward)
-    lp = jnp.where(accept, lp, state.lp)
-    prior = state.prior
+    if adaptation is not None:
+        lattice = jnp.where(snapping, snap_lattice, lattice)
     if gaussian is not None:
-        # P is symmetric: its row j (contiguous) is the column P[:, j]. O(S).
-        rho = jnp.where(accept, delta, jnp.zeros((), dtype))
-        prior = GaussianPriorState(
-            u=prior.u + rho * gaussian.precision[j],
-            log_prior=jnp.where(accept, new_log_prior, prior.log_prior),
-        )
         prior, lp = _maybe_refresh(gaussian, prior, lp, reward, (state.i + 1) % PRIOR_REFRESH == 0)
 
     # ------------------------------------------------ shift: R + δ·1 (a solver's ``shift``)
@@ -424,10 +462,10 @@ def policywalk_kernel(
     if shift_move and isinstance(solver, ShiftSolver) and gaussian is None and not per_state:
         shift = solver.shift
         s_sign = jnp.where(coin_from(w["shift"][0]), 1, -1).astype(jnp.int32)
-        d = state.steps[0]
+        d = steps[0]
         s_lat = lattice + s_sign
         s_reward = jnp.where(
-            adapting, reward + s_sign.astype(dtype) * d, state.steps * s_lat.astype(dtype)
+            adapting, reward + s_sign.astype(dtype) * d, steps * s_lat.astype(dtype)
         )
         s_slack = jnp.where(adapting, jnp.zeros((), dtype), 1e-4 * d)
         s_in = jnp.all(s_reward >= state.lower - s_slack) & jnp.all(
@@ -469,7 +507,6 @@ def policywalk_kernel(
         alpha_step = jnp.where(state.i + 1 == state.num_warmup, frozen, alpha_step)
 
     # ------------------------------------------------ step-size adaptation (warm-up only)
-    steps, adaptation = state.steps, state.adaptation
     if adaptation is not None:
         _, update, _ = dual_averaging(target_accept_prob)
         adapted = update(adaptation, j if per_state else 0, accept_prob)
@@ -491,14 +528,11 @@ def policywalk_kernel(
         adaptation=adaptation,
         prior=prior,
     )
-    if adaptation is not None:
-        finishing = state.i + 1 == state.num_warmup
-        new = _finish_warmup(new, finishing, problem, solver, log_density_fn, k_solver)
     info = PolicyWalkInfo(
         accept_prob=accept_prob,
         is_accepted=accept,
         solver_called=called,
-        num_switches=jnp.asarray(sinfo.num_switches, jnp.int32),
+        num_switches=switches,
         alpha_accept_prob=alpha_accept_prob,
         proposal_state=jnp.asarray(j, jnp.int32),
         proposal_move=jnp.asarray(delta, dtype),
@@ -508,56 +542,6 @@ def policywalk_kernel(
 
 def _select(pred, a, b):
     return jax.tree.map(lambda x, y: jnp.where(pred, x, y), a, b)
-
-
-def _finish_warmup(state, due, problem, solver, log_density_fn, rng_key):
-    """Freeze the adapted steps and snap the chain onto their lattice, when ``due``.
-
-    The frozen step of each group is its dual-averaged value (at most ``max_step``); the
-    reward is rounded onto the lattice ``δ·ℤ`` inside the box; the solver is
-    moved there by one single-coordinate proposal per state (each committed), and ``lp`` (and
-    a Gaussian prior's cached term) is recomputed from scratch. A while loop of zero or one
-    iteration, so that no conditional copies the solver's cache.
-    """
-    n = problem.num_states
-    dtype = state.steps.dtype
-    bounded = jnp.isfinite(state.lower)
-
-    def body(carry):
-        st, _ = carry
-        frozen = jnp.broadcast_to(jnp.exp(st.adaptation.log_step_avg), (n,)).astype(dtype)
-        steps = jnp.minimum(frozen, st.max_step)
-        big = jnp.asarray(2**30, dtype)
-        lo = jnp.where(bounded, jnp.ceil(st.lower / steps - 1e-4), -big)
-        hi = jnp.where(bounded, jnp.floor(st.upper / steps + 1e-4), big)
-        reward = st.z["reward"]
-        lattice = jnp.clip(jnp.round(reward / steps), lo, hi).astype(jnp.int32)
-        target = steps * lattice.astype(dtype)
-
-        def move(s, c):
-            sst, cur = c
-            new = cur.at[s].set(target[s])
-            prop, _, _ = solver.propose(problem, sst, new, s, new[s] - cur[s], rng_key)
-            return solver.commit(problem, sst, prop, new, jnp.array(True)), new
-
-        sstate, reward = lax.fori_loop(0, n, move, (st.solver_state, reward))
-        q = solver.q_values(problem, sstate, reward)
-        alpha = st.z.get("alpha")
-        rest = jnp.asarray(log_density_fn(reward, q, alpha), dtype)
-        prior = st.prior
-        if st.gaussian is not None:
-            prior = _refresh_gaussian(st.gaussian, reward)
-            lp = prior.log_prior + rest
-        else:
-            lp = rest
-        values = dict(st.z, reward=reward)
-        st = st._replace(
-            z=values, lattice=lattice, steps=steps, solver_state=sstate, lp=lp, prior=prior
-        )
-        return st, jnp.array(False)
-
-    state, _ = lax.while_loop(lambda c: c[1], body, (state, due))
-    return state
 
 
 def _maybe_refresh(gaussian: GaussianPrior, prior: GaussianPriorState, lp, reward, due):

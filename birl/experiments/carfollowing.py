@@ -58,6 +58,7 @@ from birl.domains.idm import (
     evaluate_followers,
     idm_controller,
 )
+from birl.experiments.affinity import pin_next_core
 from birl.experiments.driving import BIRL_METHODS, BIRLFit, DrivingBIRLConfig, fit_birl
 from birl.inference.converge import NotConvergedWarning
 
@@ -542,8 +543,8 @@ def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int
 
     The pair ids are cut into ``folds`` groups by a seeded permutation; fold ``k`` trains on
     the others (:func:`run_carfollowing` into ``out_dir/fold-k``) and scores group ``k``.
-    ``workers > 1`` fits that many folds at once in spawned processes; every fold is seeded
-    on its own (``seed + k``), so the results do not depend on ``workers``.
+    ``workers > 1`` fits that many folds at once in spawned processes pinned one per core
+    (:mod:`birl.experiments.affinity`); folds are seeded ``seed + k``, whatever ``workers``.
     ``out_dir/metrics.csv`` pools the folds' test metrics (a ``fold`` column added) and
     ``out_dir/summary.csv`` summarises them over all pairs (:func:`summarise_metrics`).
     """
@@ -567,9 +568,9 @@ def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int
         for job in jobs:  # the worker processes fill the cores: no NUTS threads inside them
             job["birl"] = dataclasses.replace(job["birl"] or DrivingBIRLConfig(),
                                               nuts_chain_method="sequential")  # fmt: skip
-        # spawn, not fork: JAX's and XLA's threads do not survive a fork
-        spawn = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=spawn) as pool:
+        spawn = multiprocessing.get_context("spawn")  # not fork: XLA's threads do not survive it
+        pool_kw = dict(mp_context=spawn, initializer=pin_next_core, initargs=(spawn.Value("i", 0),))
+        with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), **pool_kw) as pool:
             futures = [pool.submit(_run_fold, job) for job in jobs]
             results = [f.result() for f in futures]
         for k, res in enumerate(results):  # a worker's warnings do not reach this process

@@ -16,6 +16,7 @@ import uuid
 from collections.abc import Sequence
 from typing import NamedTuple
 
+from birl.experiments.affinity import LOCAL_WORKER_VARIABLE, pin_local_dask_worker
 from birl.experiments.domains import get_domain
 from birl.experiments.trials import run_trial
 
@@ -77,6 +78,7 @@ def execute_trial(task: TrialTask) -> dict:
     A grouped task (a driving fold) returns ``outcomes``, one per method, sharing the fold's
     ``cpu_time``.
     """
+    pin_local_dask_worker()  # one core per local worker, before its first JAX computation
     start = time.process_time()
     try:
         if isinstance(task.method, tuple):  # a grouped domain: every method of the trial
@@ -227,6 +229,7 @@ def _dask_client(scheduler, workers: int, timeout: float = DEFAULT_SCHEDULER_TIM
         return
     env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
     env.update(WORKER_ENVIRONMENT)
+    env[LOCAL_WORKER_VARIABLE] = "1"  # these workers pin themselves, one core each
     if "XLA_FLAGS" in os.environ:
         env["XLA_FLAGS"] = f"{os.environ['XLA_FLAGS']} {WORKER_ENVIRONMENT['XLA_FLAGS']}"
     if "JAX_PLATFORMS" in os.environ:

@@ -25,7 +25,11 @@ Ratios are against the references, all run in this process. Targets (issue 14): 
 compile ≤ 3 s at 256 states and none on the second call; compiled step ≥ 50,000
 proposals/s at Levine n = 16 (256 states) and ≥ 10,000/s on the 625-state, K = 32 problem.
 
-Run: ``python benchmarks/policywalk.py [--proposals N] [--reference-proposals N]``.
+Run: ``python benchmarks/policywalk.py [--proposals N] [--reference-proposals N] [--one-core]``.
+``--one-core`` pins the process to one CPU before JAX starts, so that XLA's thread pool has one
+thread: "one core" as the targets state it. On this 2-core machine the compiled step was then
+1.2–1.6× faster at 256 states and compilation 1.3–1.8× slower
+(:mod:`birl.experiments.affinity`)
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import sys
 import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -43,6 +48,9 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 os.environ.setdefault(
     "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 )
+if "--one-core" in sys.argv[1:] and hasattr(os, "sched_setaffinity"):
+    # Before JAX starts: XLA sizes its thread pool from the CPUs this process may use.
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -222,6 +230,12 @@ def main():
     ap.add_argument("--proposals", type=int, default=20_000)
     ap.add_argument("--reference-proposals", type=int, default=400)
     ap.add_argument("--naive-proposals", type=int, default=100)
+    ap.add_argument(
+        "--one-core",
+        action="store_true",
+        help="pin the process to one CPU before JAX starts (XLA's thread pool then has one "
+        "thread: the step runs faster, compilation more slowly)",
+    )
     args = ap.parse_args()
     rows = []
     cases = []
@@ -233,7 +247,9 @@ def main():
     w = objectworld.thesis(n=25, num_colour1=8, num_colour2=8, num_candidates=32, seed=0)
     demos = w.demonstrations(jax.random.key(1), num_trajectories=50, length=4)
     cases.append(("thesis 25×25 (S=625, K=32)", w.problem, demos, 0.05, 1.0))
-    print(f"jax {jax.__version__}, devices {jax.devices()}, float {jnp.zeros(1).dtype}")
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else "?"
+    dtype = jnp.zeros(1).dtype
+    print(f"jax {jax.__version__}, devices {jax.devices()}, float {dtype}, CPUs {cpus}")
     for name, problem, demos, step, r_max in cases:
         kw = dict(r_max=r_max, alpha=5.0)
         first, compile_s, n_first = end_to_end_rate(

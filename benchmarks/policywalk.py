@@ -48,9 +48,11 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 os.environ.setdefault(
     "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 )
-if "--one-core" in sys.argv[1:] and hasattr(os, "sched_setaffinity"):
+if "--one-core" in sys.argv[1:]:
+    from birl.experiments.affinity import pin_to_core
+
     # Before JAX starts: XLA sizes its thread pool from the CPUs this process may use.
-    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    pin_to_core(0)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -20,9 +20,14 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["LOCAL_WORKER_VARIABLE", "PIN_VARIABLE", "pin_local_dask_worker", "pin_next_core",
-           "pin_to_core",
-           "pinning_enabled"]  # fmt: skip
+__all__ = [
+    "LOCAL_WORKER_VARIABLE",
+    "PIN_VARIABLE",
+    "pin_local_dask_worker",
+    "pin_next_core",
+    "pin_to_core",
+    "pinning_enabled",
+]
 
 PIN_VARIABLE = "BIRL_PIN_WORKERS"
 """Environment variable: ``0`` (or ``false``/``no``/``off``) keeps the workers unpinned."""

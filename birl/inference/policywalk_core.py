@@ -402,7 +402,7 @@ def policywalk_kernel(
     def move(m, carry):
         """One Metropolis–Hastings move through the solver: the coordinate proposal, or,
         when snapping, the forced move of ``R_m`` onto the frozen lattice."""
-        sst, cur, lp0, prior, *_ = carry
+        sst, cur, lp0, prior, _, _, called, switches = carry
         if adaptation is None:
             jm, new = j, proposed
         else:
@@ -427,8 +427,8 @@ def policywalk_kernel(
                 u=prior.u + rho * gaussian.precision[jm],
                 log_prior=jnp.where(acc, new_log_prior, prior.log_prior),
             )
-        called = carry[6] | (jnp.asarray(sinfo.solver_called) & (in_box | snapping))
-        switches = carry[7] + jnp.asarray(sinfo.num_switches, jnp.int32)
+        called = called | (jnp.asarray(sinfo.solver_called) & (in_box | snapping))
+        switches = switches + jnp.asarray(sinfo.num_switches, jnp.int32)
         cur, lp0 = jnp.where(acc, new, cur), jnp.where(acc, lp_new, lp0)
         return sst, cur, lp0, prior, a_prob, acc, called, switches
 

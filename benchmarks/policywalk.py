@@ -25,11 +25,13 @@ Ratios are against the references, all run in this process. Targets (issue 14): 
 compile ≤ 3 s at 256 states and none on the second call; compiled step ≥ 50,000
 proposals/s at Levine n = 16 (256 states) and ≥ 10,000/s on the 625-state, K = 32 problem.
 
-Run: ``python benchmarks/policywalk.py [--proposals N] [--reference-proposals N] [--one-core]``.
-``--one-core`` pins the process to one CPU before JAX starts, so that XLA's thread pool has one
-thread: "one core" as the targets state it. On this 2-core machine the compiled step was then
-1.2–1.6× faster at 256 states and compilation 1.3–1.8× slower
-(:mod:`birl.experiments.affinity`)
+Run: ``python benchmarks/policywalk.py [--proposals N] [--reference-proposals N]
+[--one-core | --one-thread]``. ``--one-core`` pins the process to one CPU before JAX starts, so
+that XLA's thread pool has one thread: "one core" as the targets state it. On this 2-core
+machine the compiled step was then 1.2–1.6× faster at 256 states and compilation 1.3–1.8×
+slower (:mod:`birl.experiments.affinity`). ``--one-thread`` gives the pool one thread without
+pinning (:func:`birl.set_xla_cpu_threads`): the step as fast (1.24–1.32× the default at 256
+states), compilation unchanged.
 """
 
 from __future__ import annotations
@@ -53,6 +55,10 @@ if "--one-core" in sys.argv[1:]:
 
     # Before JAX starts: XLA sizes its thread pool from the CPUs this process may use.
     pin_to_core(0)
+if "--one-thread" in sys.argv[1:]:
+    from birl.xla_threads import set_xla_cpu_threads
+
+    set_xla_cpu_threads(1)  # before JAX starts: one pool thread, the CPUs left as they are
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -238,6 +244,12 @@ def main():
         help="pin the process to one CPU before JAX starts (XLA's thread pool then has one "
         "thread: the step runs faster, compilation more slowly)",
     )
+    ap.add_argument(
+        "--one-thread",
+        action="store_true",
+        help="one thread in XLA's CPU pool (birl.set_xla_cpu_threads(1)), the CPUs left as "
+        "they are: the step as fast as pinned, compilation as fast as unpinned",
+    )
     args = ap.parse_args()
     rows = []
     cases = []
@@ -251,7 +263,12 @@ def main():
     cases.append(("thesis 25×25 (S=625, K=32)", w.problem, demos, 0.05, 1.0))
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else "?"
     dtype = jnp.zeros(1).dtype
-    print(f"jax {jax.__version__}, devices {jax.devices()}, float {dtype}, CPUs {cpus}")
+    from birl.xla_threads import xla_cpu_threads
+
+    print(
+        f"jax {jax.__version__}, devices {jax.devices()}, float {dtype}, CPUs {cpus}, "
+        f"XLA CPU pool threads {xla_cpu_threads()}"
+    )
     for name, problem, demos, step, r_max in cases:
         kw = dict(r_max=r_max, alpha=5.0)
         first, compile_s, n_first = end_to_end_rate(

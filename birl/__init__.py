@@ -17,6 +17,7 @@ from __future__ import annotations
 import importlib.util
 
 from birl.compilation_cache import enable_compilation_cache
+from birl.xla_threads import set_xla_cpu_threads, xla_cpu_threads
 
 __version__ = "0.1.0"
 
@@ -26,6 +27,8 @@ __all__ = [
     "enable_compilation_cache",
     "has_module",
     "require_extra",
+    "set_xla_cpu_threads",
+    "xla_cpu_threads",
 ]
 
 

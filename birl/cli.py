@@ -169,6 +169,16 @@ def _root(
 ):
     """Bayesian inverse reinforcement learning with continuous actions."""
     _STATE["debug"] = debug
+    if (threads := os.environ.get("BIRL_XLA_THREADS")) is not None:
+        from birl.xla_threads import set_xla_cpu_threads
+
+        try:
+            set_xla_cpu_threads(int(threads))
+        except ValueError:
+            raise UsageError(
+                f"BIRL_XLA_THREADS must be an integer >= 1 (XLA's CPU pool threads); got "
+                f"{threads!r}"
+            ) from None
 
 
 @contextlib.contextmanager
@@ -254,8 +264,10 @@ def demo(
 ):
     """Run BIRL on the embedded default (thesis Object-World setting 2) and write a report."""
     from birl.demo import run_demo
+    from birl.xla_threads import default_to_one_thread
 
     _check_output_folder(out)
+    default_to_one_thread()  # one chain stream: see birl.xla_threads
     if samples % thinning:
         raise UsageError(f"--samples ({samples}) must be a multiple of --thinning ({thinning})")
     with _flags(

@@ -33,6 +33,7 @@ from birl.inference.implicit_q import NUTS_SOLVERS, differentiable_q, expect_tra
 from birl.models.demonstrations import Demonstrations
 from birl.models.likelihood import birl_model
 from birl.models.problem import Problem
+from birl.xla_threads import xla_cpu_threads
 
 __all__ = [
     "CHAIN_METHODS",
@@ -57,11 +58,15 @@ CHAIN_METHODS = ("parallel", "sequential")
 
 
 def available_cores() -> int:
-    """The CPU cores this process may run on (its affinity mask, else ``os.cpu_count()``)."""
+    """The chains this process can run at once: the CPU cores it may run on (its affinity
+    mask, else ``os.cpu_count()``), and no more than XLA's CPU pool has threads
+    (:func:`birl.xla_threads.xla_cpu_threads`: with one thread, chains run from several
+    threads would all queue on it)."""
     try:
-        return max(len(os.sched_getaffinity(0)), 1)
+        cores = max(len(os.sched_getaffinity(0)), 1)
     except AttributeError:  # not on Linux
-        return max(os.cpu_count() or 1, 1)
+        cores = max(os.cpu_count() or 1, 1)
+    return min(cores, xla_cpu_threads())
 
 
 # --------------------------------------------------------------------------- model
@@ -408,11 +413,11 @@ def run_nuts(
         length would have made after the first run's.
     chain_method : {"parallel", "sequential"}
         ``"parallel"`` (default): one compiled single-chain program, run for as many chains
-        at once as the process has cores (:func:`available_cores`), each call in its own
-        thread (XLA releases the GIL while it runs). ``"sequential"``: all chains one after
-        the other inside one compiled program (``lax.map``). The draws are the same, bit for
-        bit (tested); on one core, or inside a pool of worker processes that already fills the
-        cores, ``"sequential"`` avoids the threads.
+        at once as the process has cores and XLA pool threads (:func:`available_cores`),
+        each call in its own thread (XLA releases the GIL while it runs). ``"sequential"``:
+        all chains one after the other inside one compiled program (``lax.map``). The draws
+        are the same, bit for bit (tested); on one core, or inside a pool of worker processes
+        that already fills the cores, ``"sequential"`` avoids the threads.
 
     Returns
     -------

@@ -264,10 +264,8 @@ def demo(
 ):
     """Run BIRL on the embedded default (thesis Object-World setting 2) and write a report."""
     from birl.demo import run_demo
-    from birl.xla_threads import default_to_one_thread
 
     _check_output_folder(out)
-    default_to_one_thread()  # one chain stream: see birl.xla_threads
     if samples % thinning:
         raise UsageError(f"--samples ({samples}) must be a multiple of --thinning ({thinning})")
     with _flags(

@@ -10,19 +10,21 @@ proposals/s with one pool thread against 9,500–10,000 with two (a second ``MCM
 8,400–8,900 against 6,800–7,200, the 625-state problem 1,430–1,510 against 1,160–1,340),
 with the same compile time: code generation does not use this pool.
 
-One thread is right for a process that runs **one stream of computations at a time**: a
-notebook running PolicyWalk chains one after the other (``chain_method="sequential"``), a
-script, a worker process of a sweep. It is wrong for chains run side by side from threads of
-one process (:func:`birl.inference.run_nuts`'s default ``chain_method="parallel"``): their
-kernels all queue on the one thread (NUTS at 256 states went from 49 to 26 iterations/s), so
-``run_nuts`` runs its chains one after the other when the pool has one thread
-(:func:`xla_cpu_threads`). The package's own worker processes are pinned to one core each
-(:mod:`birl.experiments.affinity`), which sizes their pools at one thread too.
+One thread is right for a process that runs **one stream of computations at a time**: one
+chain at a time (``chain_method="sequential"``, or a single ``MCMC.run``), a worker process of
+a sweep. It is wrong for chains run side by side from threads of one process (the default
+``chain_method="parallel"`` of :func:`birl.inference.run_until_converged` and
+:func:`birl.inference.run_nuts`): their kernels all queue on the one thread. At 256 states two
+PolicyWalk chains made 24,700–25,600 proposals/s together with the default pool of two,
+against 14,100–17,000 with one thread (one chain alone: 11,100–11,800 against
+15,600–17,600), and NUTS went from 49 to 26 iterations/s; so both helpers run their chains
+one after the other when the pool has one thread (:func:`xla_cpu_threads`). The package's
+own worker processes are pinned to one core each (:mod:`birl.experiments.affinity`), which
+sizes their pools at one thread too.
 
-It is process-wide, so the package never calls it on its own except in ``birl demo`` (one
-chain stream): call :func:`set_xla_cpu_threads` at the top of a notebook or script, before
-the first JAX computation, or set ``BIRL_XLA_THREADS`` (or ``PJRT_NPROC``) for the ``birl``
-command line.
+It is process-wide, so the package never calls it on its own: call
+:func:`set_xla_cpu_threads` at the top of a notebook or script, before the first JAX
+computation, or set ``BIRL_XLA_THREADS`` (or ``PJRT_NPROC``) for the ``birl`` command line.
 """
 
 from __future__ import annotations
@@ -109,14 +111,3 @@ def set_xla_cpu_threads(threads: int = 1) -> int:
         )
     os.environ["PJRT_NPROC"] = str(threads)
     return threads
-
-
-def default_to_one_thread() -> bool:
-    """One pool thread, unless the environment chose (``BIRL_XLA_THREADS``, ``PJRT_NPROC``,
-    ``NPROC``) or JAX's backend has started; returns whether it set it (``birl demo``)."""
-    if "BIRL_XLA_THREADS" in os.environ or _from_environment() is not None:
-        return False
-    if _backend_started():
-        return False
-    set_xla_cpu_threads(1)
-    return True

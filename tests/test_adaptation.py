@@ -200,6 +200,29 @@ def test_run_until_converged_stops_when_mixed_or_warns_at_the_cap():
         run_until_converged(birl_model, problem, demos, rng_key=jax.random.key(0), num_chains=1)
 
 
+@pytest.mark.parametrize("warmup", [0, 200])
+def test_parallel_chains_are_the_sequential_chains_bit_for_bit(monkeypatch, warmup):
+    from birl.inference import nuts as nuts_mod
+
+    monkeypatch.setattr(nuts_mod, "available_cores", lambda: 2)  # threads even on one core
+    problem, demos = tabular_instance(num_demos=10)
+    kw = dict(rng_key=jax.random.key(3), num_warmup=warmup, num_samples=400, max_samples=1200,
+              thinning=4, step_size=0.5, rhat_max=1.0001, warn=False,
+              alpha=dist.LogNormal(0.5, 0.5))  # fmt: skip
+    seq = run_until_converged(birl_model, problem, demos, chain_method="sequential", **kw)
+    par = run_until_converged(birl_model, problem, demos, chain_method="parallel", **kw)
+    assert seq.history == par.history and len(seq.history) == 3  # the extensions ran too
+    np.testing.assert_array_equal(seq.run.reward, par.run.reward)
+    np.testing.assert_array_equal(seq.run.alpha, par.run.alpha)
+    np.testing.assert_array_equal(seq.run.acceptance_rate, par.run.acceptance_rate)
+    np.testing.assert_array_equal(seq.step_size, par.step_size)
+    for f, x in seq.run.sample_stats.items():
+        np.testing.assert_array_equal(x, par.run.sample_stats[f])
+    assert len(np.unique(par.run.reward[:, -1, 0])) > 1  # four chains, not one repeated
+    with pytest.raises(ValueError, match="unknown chain_method 'vectorized'"):
+        run_until_converged(birl_model, problem, demos, chain_method="vectorized", **kw)
+
+
 def test_unconverged_cells_are_marked_and_named():
     import pandas as pd
 

@@ -51,7 +51,6 @@ def test_too_late_after_the_first_computation(clean_env):
     with pytest.raises(RuntimeError, match="before the first JAX computation"):
         xla_threads.set_xla_cpu_threads(5)
     assert "PJRT_NPROC" not in os.environ
-    assert not xla_threads.default_to_one_thread()  # started: left alone, no error
     clean_env.setenv("PJRT_NPROC", "5")
     assert xla_threads.set_xla_cpu_threads(5) == 5  # what it already is: fine
 

@@ -12,7 +12,13 @@ criterion stopped the run and the diagnostics of every check.
 
 The chains are the compiled program of :func:`birl.inference.checkpoint.run_policywalk`
 (one compilation per shape, options and block size: every round and every later run of
-the same shapes reuses it), driven round by round.
+the same shapes reuses it), driven round by round. With ``chain_method="parallel"`` (the
+default) as many chains run at once, each from a thread of its own, as the process has
+cores and XLA pool threads (:func:`birl.inference.nuts.available_cores`: one in the pinned
+worker processes of a sweep, which then run their chains one after the other); the draws are
+those of ``"sequential"``, bit for bit. Levine n = 16 (256 states) on this 2-core machine:
+two chains side by side made 24,700–25,600 proposals/s together against 11,100–11,800 for
+one alone.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import jax
@@ -27,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from birl.inference import ExactSolver
+from birl.inference import nuts as _nuts
 from birl.inference.checkpoint import (
     PolicyWalkRun,
     _check_run_inputs,
@@ -110,6 +118,7 @@ def run_until_converged(
     solver=None,
     warn: bool = True,
     callback: Callable[[int, ConvergenceSummary], None] | None = None,
+    chain_method: str = "parallel",
     **model_kwargs,
 ) -> ConvergedRun:
     """Run PolicyWalk chains until they have mixed, or to a cap (see the module docstring).
@@ -137,6 +146,13 @@ def run_until_converged(
         stopped the run.
     callback : callable, optional
         ``callback(num_samples, summary)`` after every check.
+    chain_method : {"parallel", "sequential"}
+        ``"parallel"`` (default): up to :func:`~birl.inference.nuts.available_cores` chains
+        at once, each in a thread of its own (XLA releases the GIL while a chain runs; the
+        chains are initialised on the calling thread, since reading the model's sites runs
+        NumPyro's handlers, and the first call of the chain program is made alone, so it
+        compiles once).
+        ``"sequential"``: one chain after the other. The draws are the same, bit for bit.
     **model_kwargs
         The model's keyword arguments (``prior``, ``r_max``, ``alpha``, …).
 
@@ -162,6 +178,11 @@ def run_until_converged(
         raise ValueError(f"rhat_max must be a number >= 1; got {rhat_max!r}")
     if not (np.isfinite(ess_min) and ess_min > 0):
         raise ValueError(f"ess_min must be a positive number; got {ess_min!r}")
+    if chain_method not in _nuts.CHAIN_METHODS:
+        raise ValueError(
+            f"unknown chain_method {chain_method!r}; expected one of {_nuts.CHAIN_METHODS}"
+        )
+    threads = min(num_chains, _nuts.available_cores()) if chain_method == "parallel" else 1
     options = _kernel_options(
         step_size, adapt_step_size, target_accept_prob, redraw_prob, shift_move
     )
@@ -172,50 +193,71 @@ def run_until_converged(
     leaves = tuple(jnp.asarray(x) for x in leaves)
     keys = list(jax.random.split(rng_key, num_chains))
 
-    states, accept = [], np.zeros(num_chains)
-    for c in range(num_chains):
-        st = comp.init(keys[c], leaves, num_warmup)
-        if num_warmup:
-            st, acc, _, _ = comp.collect(st, leaves, 1, num_warmup)
-            accept[c] += float(acc)
-        states.append(st)
-    has_alpha = "alpha" in states[0].z
+    pool = ThreadPoolExecutor(max_workers=threads) if threads > 1 else None
+    compiled = set()
+
+    def each_chain(step, program: str):
+        """``step(c)`` for every chain: side by side in the pool, but chain 0 alone first
+        when ``program`` has not run yet (two threads would both compile it)."""
+        todo = list(range(num_chains))
+        if pool is None:
+            for c in todo:
+                step(c)
+            return
+        if program not in compiled:
+            step(todo.pop(0))
+            compiled.add(program)
+        list(pool.map(step, todo))
+
+    states, accept = [None] * num_chains, np.zeros(num_chains)
     rewards = [[] for _ in range(num_chains)]
     alphas = [[] for _ in range(num_chains)]
     stats = [{f: [] for f in comp.fields} for _ in range(num_chains)]
 
-    def extend(blocks: int):
-        for c in range(num_chains):
-            for _ in range(blocks):
-                st, acc, rew, sts = comp.collect(states[c], leaves, block, thinning)
-                states[c] = st
-                accept[c] += float(acc)
-                rewards[c].append(np.asarray(rew["reward"]))
-                if has_alpha:
-                    alphas[c].append(np.asarray(rew["alpha"]))
-                for f in comp.fields:
-                    stats[c][f].append(np.asarray(sts[f]))
+    def warm_up(c):
+        states[c], acc, _, _ = comp.collect(states[c], leaves, 1, num_warmup)
+        accept[c] += float(acc)
+
+    def extend(c, blocks: int):
+        for _ in range(blocks):
+            st, acc, rew, sts = comp.collect(states[c], leaves, block, thinning)
+            states[c] = st
+            accept[c] += float(acc)
+            rewards[c].append(np.asarray(rew["reward"]))
+            if "alpha" in rew:
+                alphas[c].append(np.asarray(rew["alpha"]))
+            for f in comp.fields:
+                stats[c][f].append(np.asarray(sts[f]))
 
     done, history = 0, []
     blocks = 1
-    while True:
-        extend(blocks)
-        done += blocks * num_samples
-        reward = np.stack([np.concatenate(r) for r in rewards])
-        alpha = np.stack([np.concatenate(a) for a in alphas]) if has_alpha else None
-        summary = summarise_convergence(
-            _draws_for_check(reward, alpha), rhat_max=rhat_max, ess_min=ess_min
-        )
-        history.append((done, summary.rhat_max, summary.ess_bulk_min))
-        if callback is not None:
-            callback(done, summary)
-        if summary.converged:
-            stopped = "converged"
-            break
-        blocks = min(done, max_samples - done) // num_samples
-        if blocks < 1:
-            stopped = "cap"
-            break
+    try:
+        for c in range(num_chains):  # on this thread: reading the model's sites traces it
+            states[c] = comp.init(keys[c], leaves, num_warmup)
+        if num_warmup:
+            each_chain(warm_up, "collect")
+        has_alpha = "alpha" in states[0].z
+        while True:
+            each_chain(lambda c, b=blocks: extend(c, b), "collect")
+            done += blocks * num_samples
+            reward = np.stack([np.concatenate(r) for r in rewards])
+            alpha = np.stack([np.concatenate(a) for a in alphas]) if has_alpha else None
+            summary = summarise_convergence(
+                _draws_for_check(reward, alpha), rhat_max=rhat_max, ess_min=ess_min
+            )
+            history.append((done, summary.rhat_max, summary.ess_bulk_min))
+            if callback is not None:
+                callback(done, summary)
+            if summary.converged:
+                stopped = "converged"
+                break
+            blocks = min(done, max_samples - done) // num_samples
+            if blocks < 1:
+                stopped = "cap"
+                break
+    finally:
+        if pool is not None:
+            pool.shutdown()
     iterations = np.full(num_chains, num_warmup + done)
     run = PolicyWalkRun(
         reward=reward,

@@ -46,6 +46,7 @@ notebooks: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/policywalk.py
+	$(BIN)/python benchmarks/chains.py
 	$(BIN)/python benchmarks/ile_quick.py
 	$(BIN)/python benchmarks/trpo.py
 	$(BIN)/python benchmarks/trpo_jacobian.py

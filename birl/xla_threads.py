@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["set_xla_cpu_threads", "xla_cpu_threads"]
+__all__ = ["process_cpus", "set_xla_cpu_threads", "xla_cpu_threads"]
 
 #: The environment variables XLA's CPU client reads for its pool size, in its order.
 POOL_VARIABLES = ("PJRT_NPROC", "NPROC")
@@ -48,7 +48,8 @@ def _from_environment() -> int | None:
     return None
 
 
-def _cpus() -> int:
+def process_cpus() -> int:
+    """The CPUs this process may run on: its affinity mask, else ``os.cpu_count()``."""
     try:
         return max(len(os.sched_getaffinity(0)), 1)
     except AttributeError:  # not on Linux
@@ -68,7 +69,7 @@ def xla_cpu_threads() -> int:
     True
     """
     n = _from_environment()
-    return _cpus() if n is None else max(n, 1)
+    return process_cpus() if n is None else max(n, 1)
 
 
 def _backend_started() -> bool:

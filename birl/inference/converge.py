@@ -97,6 +97,24 @@ def _draws_for_check(reward: np.ndarray, alpha: np.ndarray | None) -> np.ndarray
     return np.concatenate([reward, alpha[..., None]], axis=-1)
 
 
+def _check_round(reward, alpha, done, history, *, rhat_max, ess_min, num_samples, max_samples,
+                 callback):  # fmt: skip
+    """Diagnose the draws after ``done`` iterations per chain (appended to ``history``, then
+    ``callback``). Returns ``(summary, stopped, blocks)``: ``stopped`` is ``"converged"``,
+    ``"cap"`` or ``None``, and then the next round is ``blocks`` rounds of ``num_samples``
+    (doubling, up to ``max_samples``)."""
+    summary = summarise_convergence(
+        _draws_for_check(reward, alpha), rhat_max=rhat_max, ess_min=ess_min
+    )
+    history.append((done, summary.rhat_max, summary.ess_bulk_min))
+    if callback is not None:
+        callback(done, summary)
+    if summary.converged:
+        return summary, "converged", 0
+    blocks = min(done, max_samples - done) // num_samples
+    return summary, ("cap" if blocks < 1 else None), blocks
+
+
 def run_until_converged(
     model,
     problem: Problem,
@@ -231,6 +249,8 @@ def run_until_converged(
 
     done, history = 0, []
     blocks = 1
+    check = dict(rhat_max=rhat_max, ess_min=ess_min, num_samples=num_samples,
+                 max_samples=max_samples, callback=callback)  # fmt: skip
     try:
         for c in range(num_chains):  # on this thread: reading the model's sites traces it
             states[c] = comp.init(keys[c], leaves, num_warmup)
@@ -242,18 +262,8 @@ def run_until_converged(
             done += blocks * num_samples
             reward = np.stack([np.concatenate(r) for r in rewards])
             alpha = np.stack([np.concatenate(a) for a in alphas]) if has_alpha else None
-            summary = summarise_convergence(
-                _draws_for_check(reward, alpha), rhat_max=rhat_max, ess_min=ess_min
-            )
-            history.append((done, summary.rhat_max, summary.ess_bulk_min))
-            if callback is not None:
-                callback(done, summary)
-            if summary.converged:
-                stopped = "converged"
-                break
-            blocks = min(done, max_samples - done) // num_samples
-            if blocks < 1:
-                stopped = "cap"
+            summary, stopped, blocks = _check_round(reward, alpha, done, history, **check)
+            if stopped:
                 break
     finally:
         if pool is not None:
@@ -358,18 +368,11 @@ def run_mcmc_until_converged(
     while True:
         draws = {k: np.concatenate([np.asarray(p[0][k]) for p in parts], 1) for k in parts[0][0]}
         reward, alpha = draws["reward"], draws.get("alpha")
-        summary = summarise_convergence(
-            _draws_for_check(reward, alpha), rhat_max=rhat_max, ess_min=ess_min
-        )
-        history.append((done, summary.rhat_max, summary.ess_bulk_min))
-        if callback is not None:
-            callback(done, summary)
-        if summary.converged:
-            stopped = "converged"
-            break
-        blocks = min(done, max_samples - done) // num_samples
-        if blocks < 1:
-            stopped = "cap"
+        summary, stopped, blocks = _check_round(
+            reward, alpha, done, history, rhat_max=rhat_max, ess_min=ess_min,
+            num_samples=num_samples, max_samples=max_samples, callback=callback,
+        )  # fmt: skip
+        if stopped:
             break
         mcmc.num_samples = blocks * num_samples
         mcmc.post_warmup_state = mcmc.last_state

@@ -13,7 +13,6 @@ one compilation.
 from __future__ import annotations
 
 import hashlib
-import os
 import time
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
@@ -33,7 +32,7 @@ from birl.inference.implicit_q import NUTS_SOLVERS, differentiable_q, expect_tra
 from birl.models.demonstrations import Demonstrations
 from birl.models.likelihood import birl_model
 from birl.models.problem import Problem
-from birl.xla_threads import xla_cpu_threads
+from birl.xla_threads import process_cpus, xla_cpu_threads
 
 __all__ = [
     "CHAIN_METHODS",
@@ -62,11 +61,7 @@ def available_cores() -> int:
     mask, else ``os.cpu_count()``), and no more than XLA's CPU pool has threads
     (:func:`birl.xla_threads.xla_cpu_threads`: with one thread, chains run from several
     threads would all queue on it)."""
-    try:
-        cores = max(len(os.sched_getaffinity(0)), 1)
-    except AttributeError:  # not on Linux
-        cores = max(os.cpu_count() or 1, 1)
-    return min(cores, xla_cpu_threads())
+    return min(process_cpus(), xla_cpu_threads())
 
 
 # --------------------------------------------------------------------------- model

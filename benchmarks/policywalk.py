@@ -1,6 +1,8 @@
 """PolicyWalk throughput: what a user's ``MCMC.run`` gives, and the compiled step alone.
 
-For each problem, one chain (``JAX_PLATFORMS=cpu``, one XLA thread):
+For each problem, one chain (``JAX_PLATFORMS=cpu``; Eigen's intra-op kernels on one thread,
+``--xla_cpu_multi_thread_eigen=false``; XLA's runtime pool keeps its default size, one thread
+per CPU, unless ``--one-thread`` or ``--one-core`` is given):
 
 * **end to end**: ``MCMC(PolicyWalk(...), progress_bar=False).run`` of ``--proposals``
   iterations, a first one (compilation included; the XLA compile seconds are printed) and

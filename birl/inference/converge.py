@@ -212,19 +212,20 @@ def run_until_converged(
     keys = list(jax.random.split(rng_key, num_chains))
 
     pool = ThreadPoolExecutor(max_workers=threads) if threads > 1 else None
-    compiled = set()
+    ran = False  # whether the chain program (one for warm-up and rounds) has run yet
 
-    def each_chain(step, program: str):
+    def each_chain(step):
         """``step(c)`` for every chain: side by side in the pool, but chain 0 alone first
-        when ``program`` has not run yet (two threads would both compile it)."""
+        when the chain program has not run yet (two threads would both compile it)."""
+        nonlocal ran
         todo = list(range(num_chains))
         if pool is None:
             for c in todo:
                 step(c)
             return
-        if program not in compiled:
+        if not ran:
             step(todo.pop(0))
-            compiled.add(program)
+            ran = True
         list(pool.map(step, todo))
 
     states, accept = [None] * num_chains, np.zeros(num_chains)
@@ -255,10 +256,10 @@ def run_until_converged(
         for c in range(num_chains):  # on this thread: reading the model's sites traces it
             states[c] = comp.init(keys[c], leaves, num_warmup)
         if num_warmup:
-            each_chain(warm_up, "collect")
+            each_chain(warm_up)
         has_alpha = "alpha" in states[0].z
         while True:
-            each_chain(lambda c, b=blocks: extend(c, b), "collect")
+            each_chain(lambda c, b=blocks: extend(c, b))
             done += blocks * num_samples
             reward = np.stack([np.concatenate(r) for r in rewards])
             alpha = np.stack([np.concatenate(a) for a in alphas]) if has_alpha else None

@@ -7,7 +7,10 @@ per CPU, unless ``--one-thread`` or ``--one-core`` is given):
 * **end to end**: ``MCMC(PolicyWalk(...), progress_bar=False).run`` of ``--proposals``
   iterations, a first one (compilation included; the XLA compile seconds are printed) and
   a second one on a new ``MCMC`` object with another key and another length (it should
-  compile nothing but numpyro's reshaping of the samples);
+  compile nothing but numpyro's reshaping of the samples); and the **first-call wait**, the
+  seconds a first run (its programs forgotten) takes beyond the second run's rate, with the
+  chain's loop compiled on a second thread beside the init program
+  (:mod:`birl.inference._compile_ahead`, the default) and after it;
 * **compiled**: the kernel step alone, ``lax.scan`` over a block of proposals compiled
   once, then timed on two fresh blocks (the faster counts): the default kernel (half the
   proposals redraw a coordinate uniformly over the box, plus the shift move) and the ±δ
@@ -68,7 +71,7 @@ import numpy as np  # noqa: E402
 from numpyro.infer import MCMC  # noqa: E402
 
 from birl.domains import objectworld  # noqa: E402
-from birl.inference import ExactSolver, PolicyWalk  # noqa: E402
+from birl.inference import ExactSolver, PolicyWalk, _compile_ahead, policywalk_loop  # noqa: E402
 from birl.inference._threefry import unrolled_threefry  # noqa: E402
 from birl.models import birl_model  # noqa: E402
 
@@ -94,6 +97,19 @@ def end_to_end_rate(problem, demos, *, step, num, key=0, **model_kwargs):
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
     return num / dt, sum(compiled), len(compiled)
+
+
+def first_call_overhead(problem, demos, *, step, num, rate, ahead, **model_kwargs):
+    """Seconds a first ``MCMC.run`` of ``num`` proposals takes beyond ``num / rate`` (the
+    compiled chain's time): its programs forgotten first, the chain's loop compiled beside
+    the init program (``ahead``) or after it."""
+    policywalk_loop.clear_compiled()
+    _compile_ahead.ENABLED = ahead
+    try:
+        first, _, _ = end_to_end_rate(problem, demos, step=step, num=num, key=2, **model_kwargs)
+    finally:
+        _compile_ahead.ENABLED = True
+    return num / first - num / rate
 
 
 def compiled_rate(problem, demos, *, step, num, key=0, local=False, unrolled=True, **model_kwargs):
@@ -279,6 +295,12 @@ def main():
         second, compile_2, n_second = end_to_end_rate(
             problem, demos, step=step, num=args.proposals // 2 + 7, key=1, **kw
         )
+        over = {
+            ahead: first_call_overhead(
+                problem, demos, step=step, num=args.proposals, rate=second, ahead=ahead, **kw
+            )
+            for ahead in (False, True)
+        }
         fast, stale, c_fast = compiled_rate(problem, demos, step=step, num=args.proposals, **kw)
         rolled, _, c_rolled = compiled_rate(
             problem, demos, step=step, num=args.proposals, unrolled=False, **kw
@@ -295,6 +317,8 @@ def main():
                 second=second,
                 compile_s=compile_s,
                 compiles_second=n_second,
+                overhead=over[True],
+                overhead_serial=over[False],
                 compiled=fast,
                 compiled_rolled=rolled,
                 compiled_local=local,
@@ -309,6 +333,8 @@ def main():
             f"{compile_s:.2f} s)   x{first / vw:,.1f} ValueWalk-style\n"
             f"  MCMC.run, second {second:10,.0f} prop/s  ({n_second} XLA compiles, "
             f"{compile_2:.2f} s)   x{second / vw:,.1f} ValueWalk-style\n"
+            f"  first-call wait  {over[True]:10.2f} s       (a first run's wall beyond the "
+            f"second's rate; {over[False]:.2f} s with the loop compiled after init)\n"
             f"  compiled step    {fast:10,.0f} prop/s  (stale {stale:.2f})"
             f"   x{fast / vw:,.1f} ValueWalk-style, x{fast / slow:,.0f} naive\n"
             f"  compiled, rolled {rolled:10,.0f} prop/s  (JAX's default CPU hash; unrolled"

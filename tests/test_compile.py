@@ -1,14 +1,16 @@
 """A second PolicyWalk run on a problem of the same shapes compiles nothing."""
 
 import contextlib
+import threading
 
 import _chains
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from numpyro.infer import MCMC
 
-from birl.inference import ExactSolver, PolicyWalk
+from birl.inference import ExactSolver, PolicyWalk, _compile_ahead
 from birl.inference.checkpoint import clear_compiled_cache, run_policywalk
 from birl.inference.converge import run_until_converged
 from birl.inference.policywalk_core import _is_typed_key
@@ -227,3 +229,60 @@ def test_unrolled_threefry_draws_the_same_bits_without_a_loop():
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     # outside the scope, JAX's default (rolled) lowering is back
     assert "while(" in jax.jit(lambda k: draw(k)).lower(key).compile().as_text()
+
+
+@contextlib.contextmanager
+def compiling_threads():
+    """``(program name, thread name)`` of each XLA compilation inside the block."""
+    seen = []
+
+    def listen(event, duration, **kwargs):
+        if event == BACKEND_COMPILE:
+            seen.append((kwargs.get("fun_name", "?"), threading.current_thread().name))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield seen
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+
+
+@pytest.mark.parametrize("prior", ["uniform", "gp"])
+def test_the_chain_loop_compiles_beside_init_and_draws_the_same(monkeypatch, prior):
+    # A first run compiles the chain's loop on the worker thread while the init program
+    # compiles on the caller's; the loop's call then compiles nothing, and the draws are
+    # those of the two programs compiled one after the other.
+    features = np.array([[0.0], [0.5], [2.0]])
+    problem, demos = _chains.tabular_instance(seed=4, features=features)
+    kw = {"alpha": 2.0}
+    if prior == "gp":
+        kw.update(prior="gp", gp=GPPrior(lengthscales=1.0, variance=0.3, jitter=0.1))
+    runs = {}
+    for ahead in (True, False):
+        monkeypatch.setattr(_compile_ahead, "ENABLED", ahead)
+        for via in ("mcmc", "run_policywalk"):
+            clear_compiled_cache()
+            with compiling_threads() as seen:
+                if via == "mcmc":
+                    mcmc = _policywalk_mcmc(30, 40)
+                    mcmc.run(jax.random.key(7), problem, demos, **kw)
+                    runs[ahead, via] = np.asarray(mcmc.get_samples()["reward"])
+                else:
+                    runs[ahead, via] = _run(problem, demos, 7, **kw).reward
+            loops = [thread for name, thread in seen if "_collect_program" in name]
+            inits = [thread for name, thread in seen if "_init_program" in name]
+            assert len(loops) == 1 and len(inits) == 1, seen
+            assert inits[0] == threading.current_thread().name
+            assert loops[0].startswith("birl-compile") == ahead, seen
+    for via in ("mcmc", "run_policywalk"):
+        np.testing.assert_array_equal(runs[True, via], runs[False, via])
+
+
+def test_a_progress_bar_run_compiles_nothing_ahead():
+    problem, demos = _chains.tabular_instance(seed=4)
+    clear_compiled_cache()
+    kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5)
+    mcmc = MCMC(kernel, num_warmup=5, num_samples=5, progress_bar=True)
+    with compiling_threads() as seen:
+        mcmc.run(jax.random.key(0), problem, demos, alpha=2.0)
+    assert not any(thread.startswith("birl-compile") for _, thread in seen), seen

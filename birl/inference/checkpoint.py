@@ -153,7 +153,9 @@ def _compiled(model, problem, solver, kernel_options, leaves, model_kwargs, capa
     kwargs = dict(model_kwargs)
 
     def init(rng_key, demo_leaves, num_warmup):
-        return policywalk_loop.init(kernel, rng_key, num_warmup, problem, demo_leaves, kwargs)
+        return policywalk_loop.init(
+            kernel, rng_key, num_warmup, problem, demo_leaves, kwargs, ahead=(("z", *fields), ())
+        )
 
     def collect(state, demo_leaves, count, steps):
         state, acc, values = policywalk_loop.collect(

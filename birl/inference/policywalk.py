@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 from numpyro.infer.mcmc import MCMCKernel
 
+from birl.inference import _compile_ahead
 from birl.inference.policywalk_build import PolicyWalkAlgorithm, build_policywalk, empty_info
 from birl.inference.solvers.protocol import PolicySolver
 from birl.models.likelihood import _positive
@@ -309,12 +310,17 @@ class PolicyWalk(MCMCKernel):
         one key and no ``init_params``, it runs the compiled, cached init program of
         :mod:`birl.inference.policywalk_loop` (one compilation per shape and options, none
         on a second run) instead of executing the solver op by op; the state is the same.
+        Called by ``MCMC.run`` without a progress bar, it also starts compiling the chain's
+        loop on a second thread (:mod:`birl.inference._compile_ahead`).
         """
         plan = _policywalk_loop.init_plan(rng_key, init_params, model_args, model_kwargs)
         if plan is not None:
             problem, demos, kwargs = plan
             leaves = _policywalk_loop.demo_leaves(problem, demos)
-            return _policywalk_loop.init(self, rng_key, num_warmup, problem, leaves, kwargs)
+            ahead = _compile_ahead.mcmc_record()  # the chain's loop compiles beside init
+            return _policywalk_loop.init(
+                self, rng_key, num_warmup, problem, leaves, kwargs, ahead=ahead
+            )
         return self.init_with(rng_key, num_warmup, init_params, model_args, model_kwargs)
 
     def init_with(

@@ -44,6 +44,7 @@ import numpyro.infer.mcmc as _numpyro_mcmc
 from jax import lax
 from numpyro.util import nested_attrgetter
 
+from birl.inference import _compile_ahead
 from birl.inference._threefry import unrolled_threefry
 from birl.inference.policywalk_core import _is_typed_key
 from birl.models.demonstrations import Demonstrations
@@ -353,6 +354,7 @@ def collect(
     ``count`` and ``steps`` are traced and the record is filled :data:`RECORD_ROWS` rows per
     call of the compiled loop: one compilation serves every run length.
     """
+    _compile_ahead.wait()  # a compilation that :func:`init` started
     gaussian = getattr(state, "gaussian", None) is not None
     spec = _sample_spec(kernel, problem, model_kwargs, gaussian)
     record = (RECORD_ROWS, tuple(fields), tuple(remove_sites))
@@ -406,11 +408,28 @@ def _init_program(spec, rng_key, problem_arrays, demo_arrays, num_warmup, site):
     )
 
 
-def init(kernel, rng_key, num_warmup, problem: Problem, demo_arrays, model_kwargs: dict):
+def _compile_collect_ahead(kernel, problem, model_kwargs, shape, arrays, demo_arrays, ahead):
+    """Start compiling :func:`collect`'s program for a state of ``shape`` recording
+    ``ahead = (fields, remove_sites)`` (:mod:`birl.inference._compile_ahead`)."""
+    spec = _sample_spec(kernel, problem, model_kwargs, getattr(shape, "gaussian", None) is not None)
+    acc = jax.ShapeDtypeStruct(jnp.shape(shape.accept_prob), shape.lp.dtype)
+    i32 = jax.ShapeDtypeStruct((), jnp.int32)
+    args = (spec, (RECORD_ROWS, *map(tuple, ahead)), shape, arrays, demo_arrays, acc, i32, i32)
+    try:  # traced here: NumPyro's handlers are not thread-safe
+        with unrolled_threefry():
+            lowered = _collect_program.lower(*args)
+    except Exception:  # noqa: BLE001 - collect's own call raises it
+        return
+    _compile_ahead.submit(lowered.compile)
+
+
+def init(kernel, rng_key, num_warmup, problem: Problem, demo_arrays, model_kwargs: dict, *,
+         ahead: tuple | None = None):  # fmt: skip
     """The kernel's initial state, compiled once per shape and options.
 
     A full-Gaussian reward site (read with NumPy, the precision in float64) enters the
-    program as data: its mean, Cholesky factor and precision are arguments.
+    program as data: its mean, Cholesky factor and precision are arguments. ``ahead``: the
+    chain's record ``(fields, remove_sites)``, whose :func:`collect` then compiles beside.
     """
     num_warmup = jnp.asarray(num_warmup, jnp.int32)
     demo_arrays = tuple(jnp.asarray(x) for x in demo_arrays)
@@ -422,6 +441,9 @@ def init(kernel, rng_key, num_warmup, problem: Problem, demo_arrays, model_kwarg
     spec = _init_spec(kernel, problem, model_kwargs, gaussian is not None)
     arrays = problem_leaves(problem)[0]
     try:
+        if ahead is not None and _compile_ahead.ENABLED:
+            shape = _init_program.eval_shape(spec, rng_key, arrays, demo_arrays, num_warmup, site)
+            _compile_collect_ahead(kernel, problem, model_kwargs, shape, arrays, demo_arrays, ahead)
         return _init_program(spec, rng_key, arrays, demo_arrays, num_warmup, site)
     except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
         # A model that reads its arguments with NumPy: initialised eagerly.
@@ -450,6 +472,7 @@ def init_plan(rng_key, init_params, model_args, model_kwargs):
 
 def clear_compiled() -> None:
     """Forget the compiled chain programs (e.g. to bound memory)."""
+    _compile_ahead.wait()
     _collect_program.clear_cache()
     _init_program.clear_cache()
 

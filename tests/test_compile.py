@@ -283,6 +283,7 @@ def test_a_progress_bar_run_compiles_nothing_ahead():
     clear_compiled_cache()
     kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5)
     mcmc = MCMC(kernel, num_warmup=5, num_samples=5, progress_bar=True)
+    mcmc.progress_bar = True  # numpyro turns it off when CI or PYTEST_XDIST_WORKER is set
     with compiling_threads() as seen:
         mcmc.run(jax.random.key(0), problem, demos, alpha=2.0)
     assert not any(thread.startswith("birl-compile") for _, thread in seen), seen

@@ -21,13 +21,15 @@ BACKEND_COMPILE = "/jax/core/compile/backend_compile_duration"
 
 
 @contextlib.contextmanager
-def compilations():
-    """The names of the XLA programs compiled inside the block (a list, filled on exit)."""
+def compilations(threads: bool = False):
+    """The names of the XLA programs compiled inside the block (a list, filled on exit);
+    ``threads``: ``(name, compiling thread's name)`` pairs."""
     names = []
 
     def listen(event, duration, **kwargs):
         if event == BACKEND_COMPILE:
-            names.append(kwargs.get("fun_name", "?"))
+            name = kwargs.get("fun_name", "?")
+            names.append((name, threading.current_thread().name) if threads else name)
 
     jax.monitoring.register_event_duration_secs_listener(listen)
     try:
@@ -231,22 +233,6 @@ def test_unrolled_threefry_draws_the_same_bits_without_a_loop():
     assert "while(" in jax.jit(lambda k: draw(k)).lower(key).compile().as_text()
 
 
-@contextlib.contextmanager
-def compiling_threads():
-    """``(program name, thread name)`` of each XLA compilation inside the block."""
-    seen = []
-
-    def listen(event, duration, **kwargs):
-        if event == BACKEND_COMPILE:
-            seen.append((kwargs.get("fun_name", "?"), threading.current_thread().name))
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
-        yield seen
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
-
-
 @pytest.mark.parametrize("prior", ["uniform", "gp"])
 def test_the_chain_loop_compiles_beside_init_and_draws_the_same(monkeypatch, prior):
     # A first run compiles the chain's loop on the worker thread while the init program
@@ -262,7 +248,7 @@ def test_the_chain_loop_compiles_beside_init_and_draws_the_same(monkeypatch, pri
         monkeypatch.setattr(_compile_ahead, "ENABLED", ahead)
         for via in ("mcmc", "run_policywalk"):
             clear_compiled_cache()
-            with compiling_threads() as seen:
+            with compilations(threads=True) as seen:
                 if via == "mcmc":
                     mcmc = _policywalk_mcmc(30, 40)
                     mcmc.run(jax.random.key(7), problem, demos, **kw)
@@ -284,6 +270,6 @@ def test_a_progress_bar_run_compiles_nothing_ahead():
     kernel = PolicyWalk(birl_model, solver=ExactSolver(), step_size=0.5)
     mcmc = MCMC(kernel, num_warmup=5, num_samples=5, progress_bar=True)
     mcmc.progress_bar = True  # numpyro turns it off when CI or PYTEST_XDIST_WORKER is set
-    with compiling_threads() as seen:
+    with compilations(threads=True) as seen:
         mcmc.run(jax.random.key(0), problem, demos, alpha=2.0)
     assert not any(thread.startswith("birl-compile") for _, thread in seen), seen

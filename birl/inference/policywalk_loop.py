@@ -418,7 +418,7 @@ def _compile_collect_ahead(kernel, problem, model_kwargs, shape, arrays, demo_ar
     try:  # traced here: NumPyro's handlers are not thread-safe
         with unrolled_threefry():
             lowered = _collect_program.lower(*args)
-    except Exception:  # noqa: BLE001 - collect's own call raises it
+    except Exception:  # collect's own call raises it
         return
     _compile_ahead.submit(lowered.compile)
 

@@ -174,6 +174,15 @@ def _print_carfollowing(result, out: Path) -> None:
         f"BIRL chains {verdict}: worst R-hat {conv.get('rhat_max', float('nan')):.3f}, least "
         f"bulk ESS {conv.get('ess_bulk_min', float('nan')):.0f} ({conv.get('detail', '')})"
     )
+    feat = result.fit.features
+    if feat is not None:
+        fc = feat.convergence
+        print(
+            f"Continuous-feature BIRL (every {feat.hold / 10:g} s, look-ahead {feat.horizon:g} s, "
+            f"prior sd {feat.prior_sd:g}) {'converged' if fc['converged'] else 'NOT CONVERGED'}: "
+            f"worst R-hat {fc['rhat_max']:.3f}, least bulk ESS {fc['ess_bulk_min']:.0f} "
+            f"({fc['detail']})"
+        )
     print(f"metrics.csv, summary.csv, figures and index.html written to {out}")
 
 
@@ -202,6 +211,12 @@ def _sampler_flags():
         ),
         nuts_warmup=typer.Option(300, min=0, metavar="N", help="NUTS warm-up per chain"),
         nuts_samples=typer.Option(400, min=4, metavar="N", help="NUTS draws per chain"),
+        features=typer.Option(
+            True,
+            help="also fit the continuous-feature BIRL follower (reward linear in features of "
+            "the gap, relative speed, own speed and acceleration, H-second look-ahead; decision "
+            "interval, H and prior scale chosen by inner cross-validation on the training pairs)",
+        ),
     )
 
 
@@ -249,6 +264,7 @@ def carfollowing_fit(
     prior: str = _SF["prior"],
     nuts_warmup: int = _SF["nuts_warmup"],
     nuts_samples: int = _SF["nuts_samples"],
+    features: bool = _SF["features"],
     progress: bool = typer.Option(True, help="show a progress bar while sampling"),
 ):
     """Fit BIRL, IDM and behaviour cloning on training pairs; score them on test pairs.
@@ -257,6 +273,7 @@ def carfollowing_fit(
     the fit is saved in --out (fit.json, fit.npz) for `birl carfollowing evaluate`.
     """
     from birl.experiments.carfollowing import run_carfollowing
+    from birl.experiments.carfollowing_features import DEFAULT_FEATURES
     from birl.experiments.driving import DrivingBIRLConfig, thinning_for
 
     _check_pairs_option(train, "--train")
@@ -291,6 +308,7 @@ def carfollowing_fit(
             train_fraction=train_fraction,
             birl=birl,
             idm_starts=idm_starts,
+            features=DEFAULT_FEATURES if features else None,
         )
     _print_carfollowing(result, out)
 
@@ -335,6 +353,7 @@ def carfollowing_crossvalidate(
     prior: str = _SF["prior"],
     nuts_warmup: int = _SF["nuts_warmup"],
     nuts_samples: int = _SF["nuts_samples"],
+    features: bool = _SF["features"],
     workers: int = typer.Option(
         1, min=1, metavar="N", help="folds fitted at once (processes; results do not change)"
     ),
@@ -342,6 +361,7 @@ def carfollowing_crossvalidate(
 ):
     """K-fold cross-validation over pairs: each pair scored by a fit that never saw it."""
     from birl.experiments.carfollowing import crossvalidate_carfollowing
+    from birl.experiments.carfollowing_features import DEFAULT_FEATURES
     from birl.experiments.driving import DrivingBIRLConfig, thinning_for
 
     _check_pairs_option(pairs, "--pairs")
@@ -352,8 +372,9 @@ def carfollowing_crossvalidate(
                                  thinning=thinning_for(samples), progress=progress,
                                  sampler=sampler, prior=prior, nuts_warmup=nuts_warmup,
                                  nuts_samples=nuts_samples)  # fmt: skip
+        feature_config = DEFAULT_FEATURES if features else None
         result = crossvalidate_carfollowing(out, pairs=pairs, folds=folds, seed=seed, birl=birl,
-                                            workers=workers)  # fmt: skip
+                                            workers=workers, features=feature_config)  # fmt: skip
     cols = ["method", "mean_rmse_gap_m", "median_rmse_gap_m", "mean_rmse_speed_mps",
             "collisions", "closer_than_idm", "wilcoxon_p_gap_vs_idm"]  # fmt: skip
     print(result.summary[cols].to_string(index=False, float_format=lambda x: f"{x:.3g}"))

@@ -405,12 +405,12 @@ def test_cli_fit_writes_the_named_files(cli_fit):
     m = pd.read_csv(out / "metrics.csv")
     assert list(m.columns[:5]) == ["method", "segment_id", "rmse_gap_m", "rmse_speed_mps",
                                    "collision"]  # fmt: skip
-    assert m["segment_id"].nunique() == 3 and len(m) == 3 * 6
+    assert m["segment_id"].nunique() == 3 and len(m) == 3 * 7  # 6 methods + the feature BIRL
     s = pd.read_csv(out / "summary.csv")
     assert {"mean_rmse_gap_m", "median_rmse_gap_m", "collisions", "wilcoxon_p_gap_vs_idm"} <= set(
         s.columns
     )
-    assert "IDM (calibrated on train)" in set(s["method"]) and len(s) == 6
+    assert "IDM (calibrated on train)" in set(s["method"]) and len(s) == 7
     page = (out / "index.html").read_text()
     assert "NOT converge" in page or "NOT CONVERGED" in page
 

@@ -25,7 +25,6 @@ rmse_speed_mps, collision`` and ``final_gap_error_m, min_gap_m, duration_s``),
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import json
 import multiprocessing
 import time
@@ -59,6 +58,13 @@ from birl.domains.idm import (
     idm_controller,
 )
 from birl.experiments.affinity import pin_next_core
+from birl.experiments.carfollowing_features import (
+    DEFAULT_FEATURES,
+    FEATURE_METHOD,
+    FeatureBIRLConfig,
+    FeatureFollower,
+    fit_feature_follower,
+)
 from birl.experiments.driving import BIRL_METHODS, BIRLFit, DrivingBIRLConfig, fit_birl
 from birl.inference.converge import NotConvergedWarning
 
@@ -104,6 +110,9 @@ class CarFollowingFit:
     """(S, K, S) the transition model (kept for inspection; driving needs only the actions)."""
     demo_states: np.ndarray | None = None
     """(M,) training demonstration states."""
+    features: FeatureFollower | None = None
+    """The continuous-feature follower (:mod:`birl.experiments.carfollowing_features`), if
+    fitted: driven as :data:`~birl.experiments.carfollowing_features.FEATURE_METHOD`."""
 
     @property
     def binning(self) -> Binning:
@@ -121,7 +130,11 @@ class CarFollowingFit:
         )
         ctl["constant speed"] = lambda st: constant_speed_controller()
         ctl["behaviour cloning"] = partial(_policy_controller, self.bc.means, b)
-        return ctl, {k: (1 if k == IDM_METHOD else h) for k in ctl}
+        holds = {k: (1 if k == IDM_METHOD else h) for k in ctl}
+        if self.features is not None:
+            ctl[FEATURE_METHOD] = self.features.controller
+            holds[FEATURE_METHOD] = self.features.hold
+        return ctl, holds
 
 
 def _policy_controller(action, binning: Binning, st):
@@ -136,7 +149,9 @@ def _policy_controller(action, binning: Binning, st):
 def fit_carfollowing(train: pd.DataFrame, *, seed: int = 0,
                      config: CarFollowingConfig | None = None,
                      birl: DrivingBIRLConfig | None = None, idm_starts: int = 6,
-                     idm_max_nfev: int = 60) -> CarFollowingFit:  # fmt: skip
+                     idm_max_nfev: int = 60,
+                     features: FeatureBIRLConfig | None = DEFAULT_FEATURES,
+                     ) -> CarFollowingFit:  # fmt: skip
     """Fit bins, transition model, BIRL, IDM and behaviour cloning on training pairs only.
 
     Parameters
@@ -152,6 +167,10 @@ def fit_carfollowing(train: pd.DataFrame, *, seed: int = 0,
     idm_starts, idm_max_nfev
         IDM least-squares starts (box :meth:`~birl.domains.idm.IDMParams.physical_bounds`)
         and residual evaluations per start.
+    features : FeatureBIRLConfig or None
+        The continuous-feature follower's settings
+        (:func:`~birl.experiments.carfollowing_features.fit_feature_follower`, seeded ``seed``);
+        ``None``: not fitted.
     """
     import jax
 
@@ -180,10 +199,11 @@ def fit_carfollowing(train: pd.DataFrame, *, seed: int = 0,
     )
     s, a = demos.pairs()
     bc = BehaviourCloning.fit(s, a, num_states=config.binning.num_states)
+    follower = None if features is None else fit_feature_follower(seg, seed=seed, config=features)
     return CarFollowingFit(config=config, birl_config=birl, birl=fit, idm=idm.params,
                            idm_info=info, bc=bc, train_ids=sorted(seg["pair_id"].unique().tolist()),
                            seed=int(seed), transition=np.asarray(problem.transition),
-                           demo_states=np.asarray(s))  # fmt: skip
+                           demo_states=np.asarray(s), features=follower)  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- saving
@@ -219,6 +239,7 @@ def save_fit(fit: CarFollowingFit, fit_dir) -> Path:
         bc_fallback=fit.bc.fallback,
         train_ids=list(fit.train_ids),
         methods=[BIRL_METHODS[k] for k in f.kinds],
+        features=None if fit.features is None else fit.features.meta(),
     )
     (out / "fit.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
     arrays = dict(draws=f.draws, reward_mean=f.reward_mean, reward_std=f.reward_std, q=f.q,
@@ -230,6 +251,8 @@ def save_fit(fit: CarFollowingFit, fit_dir) -> Path:
         arrays["transition"] = fit.transition
     if fit.demo_states is not None:
         arrays["demo_states"] = fit.demo_states
+    if fit.features is not None:
+        arrays.update(fit.features.arrays())
     np.savez_compressed(out / "fit.npz", **arrays)
     return out
 
@@ -270,7 +293,9 @@ def load_fit(fit_dir) -> CarFollowingFit:
                            birl=birl, idm=idm, idm_info=info, bc=bc,
                            train_ids=list(meta["train_ids"]), seed=int(meta["seed"]),
                            transition=arr.get("transition"),
-                           demo_states=arr.get("demo_states"))  # fmt: skip
+                           demo_states=arr.get("demo_states"),
+                           features=None if meta.get("features") is None else
+                           FeatureFollower.from_saved(meta["features"], arr))  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- scoring
@@ -321,75 +346,17 @@ def summarise_metrics(metrics: pd.DataFrame, *, reference: str = IDM_METHOD) -> 
     return out.reset_index()
 
 
-def _figures(out: Path, fit: CarFollowingFit, episodes, sims, figure_pairs: int, title: str):
-    from birl.reports import highway_figures as hf
-
-    panels = []
-    for i, ep in enumerate(episodes[: int(figure_pairs)]):
-        m = slice(0, len(ep))
-        panels.append(dict(id=ep.id, t=ep.t, gap_real=ep.gap, v_real=ep.v,
-                           gaps={k: gv[0][i, m] for k, gv in sims.items()},
-                           speeds={k: gv[1][i, m] for k, gv in sims.items()}))  # fmt: skip
-    paths = [out / "carfollowing_spacing.png", out / "carfollowing_reward.png"]
-    hf.spacing_figure(panels, units="m", title=title, path=paths[0])
-    b, f = fit.binning, fit.birl
-    hf.reward_grid_figure(f.reward_mean, shape=(b.sizes[0], b.sizes[1] * b.sizes[2]),
-                          std=f.reward_std, row_label="bin(gap)",
-                          col_label=f"{b.sizes[2]}·bin(Δv) + bin(v)",
-                          marked_states=fit.demo_states, block=(None, b.sizes[2]),
-                          path=paths[1], title="Car following: learned reward")  # fmt: skip
-    return paths
-
-
-def _write_report(out: Path, *, title: str, intro: str, fit: CarFollowingFit, summary, metrics,
-                  figures, notes: str) -> Path:  # fmt: skip
-    from birl.reports import write_html_report
-
-    conv = fit.birl.convergence or {}
-    verdict = (
-        f"BIRL chains: worst R-hat {conv.get('rhat_max', float('nan')):.3f} (threshold "
-        f"{conv.get('rhat_threshold', float('nan')):g}), least bulk ESS "
-        f"{conv.get('ess_bulk_min', float('nan')):.0f} (threshold "
-        f"{conv.get('ess_threshold', float('nan')):g}); {conv.get('detail', '')}."
-    )
-    if not conv.get("converged", False):
-        verdict = "WARNING — the BIRL posterior did NOT converge. " + verdict
-    idm = fit.idm
-    idm_text = (
-        f"IDM calibrated on the training pairs by trajectory least squares from "
-        f"{fit.idm_info.get('num_starts', 1)} starts in the box {fit.idm_info.get('bounds')}: "
-        f"v0 = {idm.v0:.2f} m/s, T = {idm.T:.2f} s, s0 = {idm.s0:.2f} m, a = {idm.a:.2f} m/s², "
-        f"b = {idm.b:.2f} m/s²."
-    )
-    sections = [
-        ("Summary", [summary, notes]),
-        ("Convergence", [verdict]),
-        ("Figures", [Path(p) for p in figures]),
-        ("Baselines", [idm_text]),
-        ("Per segment", [metrics]),
-    ]
-    kwargs = {}
-    params = inspect.signature(write_html_report).parameters
-    if "convergence" in params and conv:
-        kwargs["convergence"] = {k: conv[k] for k in ("converged", "rhat_max", "ess_bulk_min",
-                                                      "rhat_threshold", "ess_threshold",
-                                                      "detail") if k in conv}  # fmt: skip
-    if "links" in params:
-        names = [("per-segment metrics", "metrics.csv"), ("summary per method", "summary.csv"),
-                 ("saved fit: choices, IDM, convergence", "fit.json"),
-                 ("saved fit: arrays (reward draws, policies)", "fit.npz")]  # fmt: skip
-        kwargs["links"] = [(label, name) for label, name in names if (out / name).is_file()]
-    return Path(write_html_report(out, title=title, sections=sections, intro=intro, **kwargs))
-
-
 def _write_outputs(out: Path, fit, metrics, sims, episodes, *, title, intro, notes,
                    figure_pairs) -> tuple[pd.DataFrame, list]:  # fmt: skip
+    from birl.reports.carfollowing_report import carfollowing_figures, write_carfollowing_report
+
     summary = summarise_metrics(metrics)
     metrics.to_csv(out / "metrics.csv", index=False)
     summary.to_csv(out / "summary.csv", index=False)
-    figures = _figures(out, fit, episodes, sims, figure_pairs, f"{title}: real vs simulated")
-    page = _write_report(out, title=title, intro=intro, fit=fit, summary=summary,
-                         metrics=metrics, figures=figures, notes=notes)  # fmt: skip
+    figures = carfollowing_figures(out, fit, episodes, sims, figure_pairs,
+                                   f"{title}: real vs simulated")  # fmt: skip
+    page = write_carfollowing_report(out, title=title, intro=intro, fit=fit, summary=summary,
+                                     metrics=metrics, figures=figures, notes=notes)  # fmt: skip
     return summary, [*figures, page]
 
 
@@ -433,6 +400,7 @@ def run_carfollowing(
     idm_starts: int = 6,
     idm_max_nfev: int = 60,
     figure_pairs: int = 4,
+    features: FeatureBIRLConfig | None = DEFAULT_FEATURES,
 ) -> CarFollowingResult:
     """Fit on training pairs, save the fit, score it on test pairs; write the outputs.
 
@@ -447,7 +415,7 @@ def run_carfollowing(
         pairs; only ``train``: that file split as the shipped one would be.
     seed : int
         Seeds the split, the transition estimate, the chains and IDM's starts.
-    config, birl, idm_starts, idm_max_nfev
+    config, birl, idm_starts, idm_max_nfev, features
         As :func:`fit_carfollowing`.
     figure_pairs : int
         Test segments in the spacing figure.
@@ -475,7 +443,7 @@ def run_carfollowing(
             stacklevel=2,
         )
     fit = fit_carfollowing(train_df, seed=seed, config=config, birl=birl, idm_starts=idm_starts,
-                           idm_max_nfev=idm_max_nfev)  # fmt: skip
+                           idm_max_nfev=idm_max_nfev, features=features)  # fmt: skip
     t_fit = time.perf_counter()
     save_fit(fit, out)
     metrics, sims, episodes = evaluate_fit(fit, test_df)
@@ -537,8 +505,9 @@ def _run_fold(job: dict) -> CarFollowingResult:
 def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int = 0,
                                config: CarFollowingConfig | None = None,
                                birl: DrivingBIRLConfig | None = None, idm_starts: int = 6,
-                               idm_max_nfev: int = 60,
-                               workers: int = 1) -> CarFollowingResult:  # fmt: skip
+                               idm_max_nfev: int = 60, workers: int = 1,
+                               features: FeatureBIRLConfig | None = DEFAULT_FEATURES,
+                               ) -> CarFollowingResult:  # fmt: skip
     """K-fold cross-validation over pairs: every pair is scored once, by a fit that never saw it.
 
     The pair ids are cut into ``folds`` groups by a seeded permutation; fold ``k`` trains on
@@ -561,7 +530,7 @@ def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int
         jobs.append(dict(out_dir=out / f"fold-{k}", train=df.loc[~df["pair_id"].isin(test_ids)],
                          test=df.loc[df["pair_id"].isin(test_ids)], seed=seed + k,
                          config=config, birl=birl, idm_starts=idm_starts,
-                         idm_max_nfev=idm_max_nfev))  # fmt: skip
+                         idm_max_nfev=idm_max_nfev, features=features))  # fmt: skip
     if workers == 1 or len(jobs) == 1:
         results = [run_carfollowing(**job) for job in jobs]
     else:
@@ -596,5 +565,12 @@ def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int
         f"R-hat {max(c.get('rhat_max', np.nan) for c in conv):.3f}, least bulk ESS "
         f"{min(c.get('ess_bulk_min', np.nan) for c in conv):.0f}."
     )
+    feat = [r.fit.features.convergence for r in results if r.fit.features is not None]
+    if feat:
+        notes += (
+            f" Continuous-feature BIRL chains converged in {sum(c['converged'] for c in feat)} "
+            f"of {len(feat)} folds, worst R-hat {max(c['rhat_max'] for c in feat):.3f}, least "
+            f"bulk ESS {min(c['ess_bulk_min'] for c in feat):.0f}."
+        )
     (out / "notes.txt").write_text(notes + "\n")
     return CarFollowingResult(results[-1].fit, metrics, summary, ids, notes=notes)

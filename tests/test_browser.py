@@ -234,7 +234,7 @@ def test_carfollowing_report(browser, tmp_path):
     out = tmp_path / "cf"
     _cli("carfollowing", "fit", "--sampler", "policywalk", "--samples", "200",
          "--max-samples", "200", "--warmup", "100", "--idm-starts", "1", "--no-progress",
-         "--out", str(out))  # fmt: skip
+         "--no-features", "--out", str(out))  # fmt: skip
     check_report(open_report(browser, out / "index.html"), banner=True)
 
 

@@ -479,7 +479,7 @@ def test_crossvalidation_scores_every_pair_once(tmp_path):
     birl = DrivingBIRLConfig(**TINY, predictive_draws=0, progress=False)
     with pytest.warns(UserWarning, match="NOT CONVERGED"):
         res = crossvalidate_carfollowing(tmp_path, pairs=df, folds=2, birl=birl, idm_starts=1,
-                                         idm_max_nfev=5)  # fmt: skip
+                                         idm_max_nfev=5, features=None)  # fmt: skip
     m = pd.read_csv(tmp_path / "metrics.csv")
     assert sorted(m["fold"].unique()) == [0, 1]
     assert m.groupby("segment_id")["fold"].nunique().eq(1).all()  # each pair in one fold
@@ -491,7 +491,7 @@ def test_crossvalidation_scores_every_pair_once(tmp_path):
     # two folds at once in spawned processes: the same files
     with pytest.warns(UserWarning, match="NOT CONVERGED"):
         crossvalidate_carfollowing(tmp_path / "w2", pairs=df, folds=2, birl=birl, idm_starts=1,
-                                   idm_max_nfev=5, workers=2)  # fmt: skip
+                                   idm_max_nfev=5, workers=2, features=None)  # fmt: skip
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "w2" / "metrics.csv"), m)
 
 

@@ -88,7 +88,23 @@ def highway_fit(
         None, min=4, metavar="N", help="cap on the iterations per chain (default 4 × --samples)"
     ),
     warmup: int = typer.Option(200, min=0, metavar="N", help="warm-up iterations per chain"),
-    chains: int = typer.Option(4, min=2, metavar="N", help="PolicyWalk chains per fold"),
+    chains: int = typer.Option(4, min=2, metavar="N", help="chains per fold"),
+    sampler: str = typer.Option(
+        "policywalk",
+        metavar="NAME",
+        help="policywalk (default): PolicyWalk under the uniform prior (--warmup, --samples, "
+        "--max-samples; minutes, and it does not converge on 625 states); nuts: NUTS under the "
+        "GP prior with the Laplace mass (--nuts-warmup, --nuts-samples, extended until "
+        "converged or --nuts-max-samples; about an hour a fold on 2 cores; it converges)",
+    ),
+    nuts_warmup: int = typer.Option(150, min=0, metavar="N", help="NUTS warm-up per chain"),
+    nuts_samples: int = typer.Option(400, min=4, metavar="N", help="NUTS draws per chain"),
+    nuts_max_samples: int = typer.Option(
+        None,
+        min=4,
+        metavar="N",
+        help="cap on the NUTS draws per chain (default 4 × --nuts-samples)",
+    ),
     smooth: bool | None = typer.Option(None, "--smooth/--no-smooth", help=_SMOOTH_HELP),
     progress: bool = typer.Option(True, help="show a progress bar while sampling"),
 ):
@@ -118,7 +134,16 @@ def highway_fit(
         max_samples="--max-samples",
         num_warmup="--warmup",
         num_chains="--chains",
+        sampler="--sampler",
+        nuts_warmup="--nuts-warmup",
+        nuts_samples="--nuts-samples",
+        nuts_max_samples="--nuts-max-samples",
     ):
+        nuts = {}
+        if sampler == "nuts":  # NUTS on the merge: the GP prior, the Laplace mass
+            nuts = dict(prior="gp", nuts_mass="laplace", nuts_warmup=nuts_warmup,
+                        nuts_samples=nuts_samples, nuts_max_samples=4 * nuts_samples
+                        if nuts_max_samples is None else nuts_max_samples)  # fmt: skip
         birl = DrivingBIRLConfig(
             num_warmup=warmup,
             num_samples=samples,
@@ -127,6 +152,8 @@ def highway_fit(
             thinning=thinning_for(samples),
             predictive_draws=20,
             progress=progress,
+            sampler=sampler,
+            **nuts,
         )
         try:
             result = crossvalidate_highway(

@@ -241,8 +241,8 @@ def test_carfollowing_report(browser, tmp_path):
 @pytest.mark.slow
 def test_highway_report(browser, tmp_path):
     out = tmp_path / "hw"
-    _cli("highway", "fit", "--folds", "2", "--max-scenarios", "6", "--samples", "20",
-         "--warmup", "10", "--no-progress", "--out", str(out))  # fmt: skip
+    _cli("highway", "fit", "--folds", "2", "--max-scenarios", "6", "--sampler", "policywalk",
+         "--samples", "20", "--warmup", "10", "--no-progress", "--out", str(out))  # fmt: skip
     found = check_report(
         open_report(browser, out / "index.html"), banner=True, min_tables=4, min_images=4
     )

@@ -116,6 +116,13 @@ class DrivingBIRLConfig(BIRLConfig):
     """NUTS's dual-averaging target."""
     dense_mass: bool = False
     """NUTS adapts a dense (``True``) or a diagonal mass matrix in warm-up."""
+    nuts_mass: str = "adapted"
+    """``"adapted"``: the mass matrix adapted in warm-up (``dense_mass``), chains from
+    uniform starts; ``"laplace"`` (GP prior only): the fixed dense mass ``H⁻¹`` of the
+    Laplace approximation at the MAP reward and chains from its over-dispersed draws
+    (:mod:`birl.inference.laplace`; the warm-up adapts the step size only). The same
+    posterior, whitened: on the 625-state merge NUTS's adapted diagonal mass ran at its
+    tree-depth cap (95–127 leapfrog steps a draw) and the Laplace mass at 31."""
     nuts_chain_method: str = "parallel"
     """``"parallel"``: the NUTS chains run as many at once as there are cores (threads);
     ``"sequential"``: one after the other (:func:`birl.inference.run_nuts`; the same draws).
@@ -161,6 +168,13 @@ class DrivingBIRLConfig(BIRLConfig):
             raise ValueError(
                 "nuts_chain_method must be 'parallel' or 'sequential'; got "
                 f"{self.nuts_chain_method!r}"
+            )
+        if self.nuts_mass not in ("adapted", "laplace"):
+            raise ValueError(f"nuts_mass must be 'adapted' or 'laplace'; got {self.nuts_mass!r}")
+        if self.nuts_mass == "laplace" and self.prior != "gp":
+            raise ValueError(
+                "nuts_mass='laplace' needs prior='gp' (the Laplace approximation lives on all "
+                f"of R^S, not the uniform prior's box); got prior={self.prior!r}"
             )
         if not 0.0 < self.target_accept_prob < 1.0:
             raise ValueError(
@@ -391,6 +405,26 @@ def _fit_nuts(problem: Problem, demos: Demonstrations, rng_key, config: DrivingB
               f"{config.nuts_samples}) iterations, tree depth <= {config.max_tree_depth} ...",
               file=sys.stderr, flush=True)  # fmt: skip
     t0 = time.perf_counter()
+    whitened, laplace_note = {}, ""
+    if config.nuts_mass == "laplace":
+        import jax
+
+        from birl.inference.laplace import laplace_approximation, laplace_start
+
+        lap = laplace_approximation(problem, demos, prior=config.prior, gp=gp,
+                                    alpha=config.alpha)  # fmt: skip
+        seed = int(jax.random.randint(rng_key, (), 0, 2**31 - 1))
+        whitened = dict(init_params=laplace_start(lap, config.num_chains, seed),
+                        inverse_mass_matrix=lap.covariance)  # fmt: skip
+        laplace_note = (
+            f"; fixed mass H^-1 of the Laplace approximation at the MAP ({lap.iterations} "
+            f"L-BFGS iterations, Hessian eigenvalues {lap.eigenvalues[0]:.3g} to "
+            f"{lap.eigenvalues[1]:.3g}, {lap.floored} floored at the prior's), starts from its "
+            f"draws x2 ({lap.wall_s:.0f} s)"
+        )
+        if config.progress:
+            print(f"{label}: Laplace approximation{laplace_note[1:]}", file=sys.stderr,
+                  flush=True)  # fmt: skip
 
     def report(done, s):
         more = min(done, config.nuts_max_samples - done)
@@ -405,7 +439,7 @@ def _fit_nuts(problem: Problem, demos: Demonstrations, rng_key, config: DrivingB
         callback=report, prior=config.prior, r_max=config.r_max, alpha=config.alpha, gp=gp,
         max_tree_depth=config.max_tree_depth, dense_mass=config.dense_mass,
         target_accept_prob=config.target_accept_prob, num_chains=config.num_chains,
-        chain_method=config.nuts_chain_method,
+        chain_method=config.nuts_chain_method, **whitened,
     )  # fmt: skip
     wall = time.perf_counter() - t0
     s, raw, done = out.summary, out.raw_summary, out.num_samples
@@ -421,6 +455,7 @@ def _fit_nuts(problem: Problem, demos: Demonstrations, rng_key, config: DrivingB
         f"{np.mean(stats['num_steps']):.0f} leapfrog steps a draw, {divergences} divergences; "
         f"convergence judged on the centred reward R - mean_s R (raw worst R-hat "
         f"{raw.rhat_max:.3f}, along the constant that the likelihood does not see)"
+        f"{laplace_note}"
     )
     convergence = dict(converged=bool(s.converged), rhat_max=float(s.rhat_max),
                        ess_bulk_min=float(s.ess_bulk_min), rhat_threshold=float(s.rhat_threshold),

@@ -525,9 +525,12 @@ def crossvalidate_highway(data, *, folds: int = 5, seed: int = 0,
         rhat_threshold=float(birl.rhat_max),
         ess_threshold=float(birl.ess_min),
         detail=f"{int(fold_table['converged'].sum())} of {folds} folds converged; "
-        f"{birl.num_chains} chains per fold, {birl.num_warmup} warm-up, "
-        f"{birl.num_samples} to at most {birl.max_samples} iterations per chain",
-    )
+        f"{birl.num_chains} chains per fold, " + (
+            f"NUTS ({birl.nuts_mass} mass), {birl.nuts_warmup} warm-up, {birl.nuts_samples} "
+            f"to at most {birl.nuts_max_samples} draws per chain"
+            if birl.sampler == "nuts" else f"PolicyWalk, {birl.num_warmup} warm-up, "
+            f"{birl.num_samples} to at most {birl.max_samples} iterations per chain"),
+    )  # fmt: skip
     notes = (
         f"{len(abc.scenarios)} A–B–C scenarios, {len(pool.scenarios)} risk-prone, {len(ids)} "
         f"long enough and evaluated in {folds} folds (seed {seed}); smoothed: "

@@ -6,6 +6,7 @@ TRPO optimiser, loaded on first use of a TRPO name.
 """
 
 from birl.inference.convergence import ess_bulk, rank_normalised_rhat, summarise_convergence
+from birl.inference.laplace import LaplaceApproximation, laplace_approximation, laplace_start
 from birl.inference.nuts import (
     NUTSAlgorithm,
     NUTSInfo,
@@ -64,6 +65,9 @@ __all__ = [
     "random_walk_candidates",
     "run_nuts",
     "run_nuts_until_converged",
+    "LaplaceApproximation",
+    "laplace_approximation",
+    "laplace_start",
     "summarise_convergence",
 ]
 

@@ -29,6 +29,7 @@ from numpyro.infer.util import initialize_model
 
 from birl.inference import implicit_q
 from birl.inference.implicit_q import NUTS_SOLVERS, differentiable_q, expect_transpose
+from birl.inference.laplace import given_start_and_mass
 from birl.models.demonstrations import Demonstrations
 from birl.models.likelihood import birl_model
 from birl.models.problem import Problem
@@ -194,7 +195,7 @@ def _nuts_binder(problem, model_kwargs, settings, traced, rng_key):
     """``bind(demos) -> NUTSAlgorithm``: the model initialised once on the concrete
     demonstrations ``traced``; ``bind`` takes demonstrations of the same shapes (tracers
     inside a compiled program) as the potential's argument."""
-    num_warmup, _, target, depth, dense, solver, radius = settings
+    num_warmup, _, target, depth, dense, solver, radius, _ = settings
     model = partial(nuts_model, problem, solver=solver, **model_kwargs)
     info, potential_fn_gen, postprocess_fn, _ = initialize_model(
         rng_key, model, model_args=(traced,), dynamic_args=True
@@ -205,10 +206,13 @@ def _nuts_binder(problem, model_kwargs, settings, traced, rng_key):
 
 
 def _bind(init_kernel, sample_kernel, postprocess_fn, prototype, settings, demos):
-    num_warmup, _, target, depth, dense, _, radius = settings
+    num_warmup, _, target, depth, dense, _, radius, (given_start, given_mass) = settings
     args = (demos,)
 
-    def init(key):
+    def init(start):
+        # ``start``: a chain's key, or with a given start or mass ``(key, z0, mass)`` (the
+        # reward's unconstrained start, the fixed inverse mass matrix; either may be None)
+        key, z_given, mass = start if (given_start or given_mass) else (start, None, None)
         k_init, k_chain = jax.random.split(key)
         leaves, tree = jax.tree.flatten(prototype)
         keys = jax.random.split(k_init, len(leaves))
@@ -219,6 +223,11 @@ def _bind(init_kernel, sample_kernel, postprocess_fn, prototype, settings, demos
                 for k, x in zip(keys, leaves)
             ],
         )
+        if given_start:
+            z0 = dict(z0, reward=jnp.asarray(z_given, jnp.result_type(z0["reward"])))
+        fixed = {}
+        if given_mass:
+            fixed = dict(inverse_mass_matrix=mass, adapt_mass_matrix=False)
         return init_kernel(
             z0,
             num_warmup,
@@ -227,6 +236,7 @@ def _bind(init_kernel, sample_kernel, postprocess_fn, prototype, settings, demos
             max_tree_depth=depth,
             model_args=args,
             rng_key=k_chain,
+            **fixed,
         )
 
     def step(key, state):
@@ -279,7 +289,7 @@ def build_nuts(
     if solver not in NUTS_SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; expected one of {NUTS_SOLVERS}")
     settings = (int(num_warmup), 0, float(target_accept_prob), int(max_tree_depth),
-                bool(dense_mass), solver, float(init_radius))  # fmt: skip
+                bool(dense_mass), solver, float(init_radius), (False, False))  # fmt: skip
     kwargs = dict(dict(prior="uniform", r_max=1.0, sigma=1.0, alpha=1.0, gp=None), **model_kwargs)
     key = jax.random.key(0) if rng_key is None else rng_key
     traced = _traced_demos(problem, demos)
@@ -340,7 +350,7 @@ def _compiled_chains(problem, model_kwargs, settings, traced, args, *, resume: b
         alg = bind(demos)
         # numpyro's sample kernel reads settings its init kernel records when traced (tree
         # depth, warm-up length); the init's own result is unused, so it is compiled away
-        alg.init(jax.random.key(0))
+        alg.init(_dummy_start(settings, states))
         return lax.map(lambda st: _sample(alg, st, num_samples), states)
 
     compiled = jax.jit(resumed if resume else chains).lower(args, traced).compile()
@@ -348,6 +358,18 @@ def _compiled_chains(problem, model_kwargs, settings, traced, args, *, resume: b
     while len(_CACHE) > _CACHE_SIZE:
         _CACHE.popitem(last=False)
     return _CACHE[key], time.perf_counter() - start
+
+
+def _dummy_start(settings, states):
+    """A start of the right structure for tracing a resumed chain's (unused) init."""
+    given_start, given_mass = settings[-1]
+    key = jax.random.key(0)
+    if not (given_start or given_mass):
+        return key
+    mass = states.adapt_state.inverse_mass_matrix
+    mass = mass[("reward",)] if isinstance(mass, dict) else mass
+    z = states.z["reward"]
+    return (key, z[0] if given_start else None, mass[0] if given_mass else None)
 
 
 def run_nuts(
@@ -370,6 +392,8 @@ def run_nuts(
     init_radius: float = 2.0,
     continue_from: NUTSRun | None = None,
     chain_method: str = "parallel",
+    init_params=None,
+    inverse_mass_matrix=None,
 ) -> NUTSRun:
     """NUTS on the BIRL posterior (numpyro's NUTS kernel), compiled end to end.
 
@@ -413,6 +437,19 @@ def run_nuts(
         all chains one after the other inside one compiled program (``lax.map``). The draws
         are the same, bit for bit (tested); on one core, or inside a pool of worker processes
         that already fills the cores, ``"sequential"`` avoids the threads.
+    init_params : array (num_chains, S), optional
+        The chains' starts in the reward's unconstrained space (the reward itself under the
+        Gaussian and GP priors), instead of the uniform draws of ``init_radius``; e.g. draws
+        from an inflated Laplace approximation (:func:`birl.inference.laplace_start`).
+    inverse_mass_matrix : array (S, S) or (S,), optional
+        A fixed inverse mass matrix over the unconstrained reward (dense, or its diagonal):
+        the warm-up then adapts only the step size. With the covariance of the Laplace
+        approximation (:func:`birl.inference.laplace_approximation`) this is NUTS in
+        coordinates that whiten the posterior's Gaussian approximation, which leaves the
+        target unchanged (the mass matrix is the kinetic energy's, not the posterior's)
+        and takes the leapfrog steps a draw from the tree-depth cap to a few dozen where the
+        likelihood's curvature spans orders of magnitude (the on-ramp merge). Not with a
+        hyperprior on ``alpha`` (the mass covers the reward only).
 
     Returns
     -------
@@ -466,6 +503,10 @@ def run_nuts(
         raise ValueError(f"unknown chain_method {chain_method!r}; expected one of {CHAIN_METHODS}")
     traced = _traced_demos(problem, demos)
     model_kwargs = dict(prior=prior, r_max=r_max, sigma=sigma, alpha=alpha, gp=gp)
+    start, mass = given_start_and_mass(problem, init_params, inverse_mass_matrix,
+                                       int(num_chains), alpha, continue_from)  # fmt: skip
+    if mass is not None:
+        dense_mass = mass.ndim == 2
     settings = (
         int(num_warmup),
         int(num_samples),
@@ -474,12 +515,16 @@ def run_nuts(
         bool(dense_mass),
         solver,
         float(init_radius),
+        (start is not None, mass is not None),
     )
     key = rng_key
     if not jax.dtypes.issubdtype(jnp.asarray(key).dtype, jax.dtypes.prng_key):
         key = jax.random.wrap_key_data(jnp.asarray(key, jnp.uint32))
     if continue_from is None:
         args = jax.random.split(key, int(num_chains))
+        if start is not None or mass is not None:
+            args = (args, start, None if mass is None else jnp.broadcast_to(
+                mass, (int(num_chains), *mass.shape)))  # fmt: skip
     elif not isinstance(continue_from, NUTSRun) or continue_from.last_state is None:
         raise TypeError("continue_from must be a NUTSRun returned by run_nuts")
     else:

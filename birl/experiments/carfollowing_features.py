@@ -275,11 +275,8 @@ def _sample(z, actions, prior_sd, seed, config: FeatureBIRLConfig):
         f"{'convergence' if s.converged else f'the cap max_samples={config.max_samples}'}), "
         f"{divergences} divergences"
     )
-    conv = dict(converged=bool(s.converged), rhat_max=float(s.rhat_max),
-                ess_bulk_min=float(s.ess_bulk_min), rhat_threshold=float(s.rhat_threshold),
-                ess_threshold=float(s.ess_threshold), num_samples=int(done),
-                num_chains=int(config.num_chains), divergences=divergences, detail=detail,
-                sampler="nuts")  # fmt: skip
+    conv = s.record(num_samples=int(done), num_chains=int(config.num_chains),
+                    divergences=divergences, detail=detail, sampler="nuts")  # fmt: skip
     return draws, conv
 
 
@@ -302,7 +299,7 @@ def _inner_cv(segments: pd.DataFrame, config: FeatureBIRLConfig, seed: int) -> p
             x, a = feature_demonstrations(train, hold)
             z, _, scale = _standardised(x, horizon)
             w = map_weights(z, a, sd)[None] / scale
-            make = {"f": lambda st, w=w: _controller(w, horizon, st)}  # noqa: B023
+            make = {"f": lambda st, w=w, horizon=horizon: _controller(w, horizon, st)}
             m, _ = evaluate_followers(episodes, make, hold=hold)
             scores.append(m["rmse_gap_m"].to_numpy())
         r = np.concatenate(scores)

@@ -376,10 +376,8 @@ def fit_birl(
         f"warm-up (every {config.thinning}th kept); stopped by "
         f"{'convergence' if out.converged else 'the cap max_samples=' + str(config.max_samples)}"
     )
-    convergence = dict(converged=bool(out.converged), rhat_max=float(s.rhat_max),
-                       ess_bulk_min=float(s.ess_bulk_min), rhat_threshold=float(s.rhat_threshold),
-                       ess_threshold=float(s.ess_threshold), num_samples=int(out.num_samples),
-                       num_chains=int(config.num_chains), detail=detail)  # fmt: skip
+    convergence = s.record(num_samples=int(out.num_samples), num_chains=int(config.num_chains),
+                           detail=detail)  # fmt: skip
     if not out.converged:
         warnings.warn(
             f"{label}: PolicyWalk posterior {s.message()} after {out.num_samples} iterations per "
@@ -457,12 +455,10 @@ def _fit_nuts(problem: Problem, demos: Demonstrations, rng_key, config: DrivingB
         f"{raw.rhat_max:.3f}, along the constant that the likelihood does not see)"
         f"{laplace_note}"
     )
-    convergence = dict(converged=bool(s.converged), rhat_max=float(s.rhat_max),
-                       ess_bulk_min=float(s.ess_bulk_min), rhat_threshold=float(s.rhat_threshold),
-                       ess_threshold=float(s.ess_threshold), num_samples=int(done),
-                       num_chains=int(config.num_chains), detail=detail, sampler="nuts",
-                       rhat_max_raw=float(raw.rhat_max), ess_bulk_min_raw=float(raw.ess_bulk_min),
-                       divergences=divergences)  # fmt: skip
+    convergence = s.record(num_samples=int(done), num_chains=int(config.num_chains),
+                           detail=detail, sampler="nuts", rhat_max_raw=float(raw.rhat_max),
+                           ess_bulk_min_raw=float(raw.ess_bulk_min),
+                           divergences=divergences)  # fmt: skip
     if config.progress:
         print(f"{label}: NUTS {s.message()} (centred reward), {wall:.0f} s", file=sys.stderr)
     if not s.converged:

@@ -114,6 +114,18 @@ class ConvergenceSummary(NamedTuple):
     converged: bool
     """``rhat_max ≤ rhat_threshold`` and ``ess_bulk_min ≥ ess_threshold``, no nan."""
 
+    def record(self, **extra) -> dict:
+        """The verdict and the worst coordinates as plain floats, then ``extra``: the
+        ``convergence`` dict of a fit (JSON-ready).
+
+        >>> ConvergenceSummary(1.002, 812.0, 1.01, 400.0, True).record(num_chains=4)
+        {'converged': True, 'rhat_max': 1.002, 'ess_bulk_min': 812.0, 'rhat_threshold': 1.01, 'ess_threshold': 400.0, 'num_chains': 4}
+        """  # noqa: E501
+        return dict(converged=bool(self.converged), rhat_max=float(self.rhat_max),
+                    ess_bulk_min=float(self.ess_bulk_min),
+                    rhat_threshold=float(self.rhat_threshold),
+                    ess_threshold=float(self.ess_threshold), **extra)  # fmt: skip
+
     def message(self) -> str:
         verdict = "converged" if self.converged else "NOT CONVERGED"
         return (

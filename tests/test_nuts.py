@@ -299,3 +299,65 @@ def test_run_nuts_until_converged_doubles_to_the_cap_and_warns():
     assert centred.raw_summary.rhat_max != centred.summary.rhat_max
     with pytest.raises(ValueError, match=r"max_samples \(10\) must be at least num_samples \(20\)"):
         run_nuts_until_converged(problem, demos, num_samples=20, max_samples=10, **kw)
+
+
+@pytest.mark.parametrize("name,kw", CASES, ids=[c[0] for c in CASES])
+def test_reference_start_gives_the_same_q_and_derivative(x64, rng, name, kw):
+    """``reference=`` only moves where the loops start: the optimal policy's evaluation and
+    an arbitrary policy's both give ``Q*`` and its implicit derivative to the tolerance."""
+    problem = _random_problem(rng, **kw)
+    r = jnp.asarray(rng.uniform(-1, 1, problem.num_states))
+    ct = jnp.asarray(rng.normal(size=(problem.num_states, problem.num_actions)))
+    g_ref = jax.grad(lambda r: jnp.sum(ct * optimal_q(problem, r)))(r)
+    optimal = np.asarray(jnp.argmax(optimal_q(problem, r), axis=1))
+    arbitrary = rng.integers(0, problem.num_actions, problem.num_states)
+    for policy in (optimal, arbitrary):
+        m = implicit_q.reference_evaluation(problem, policy)
+        q = differentiable_q(problem, r, reference=m)
+        np.testing.assert_allclose(q, optimal_q(problem, r), atol=1e-9)
+        g = jax.jit(jax.grad(lambda r, m: jnp.sum(ct * differentiable_q(problem, r, reference=m))))
+        np.testing.assert_allclose(g(r, m), g_ref, rtol=1e-8, atol=1e-8)
+
+
+def test_reference_evaluation_is_the_policys_value_and_checks_its_input(x64, rng):
+    problem = _random_problem(rng, 20, 3, sparse=True)
+    policy = rng.integers(0, 3, 20)
+    r = rng.uniform(-1, 1, 20)
+    t_pi = np.asarray(problem.transition)[np.arange(20), policy]
+    v = np.linalg.solve(np.eye(20) - 0.9 * t_pi, r)  # V^π = R + γ T_π V^π
+    np.testing.assert_allclose(implicit_q.reference_evaluation(problem, policy) @ r, v, rtol=1e-10)
+    with pytest.raises(ValueError, match=r"\(S,\) = \(20,\) integer action indices; got shape"):
+        implicit_q.reference_evaluation(problem, policy[:5])
+    with pytest.raises(ValueError, match=r"actions must lie in \[0, 3\); got 0..3"):
+        implicit_q.reference_evaluation(problem, np.r_[policy[:-1], 3])
+    m = implicit_q.reference_evaluation(problem, policy)
+    with pytest.raises(ValueError, match="reference= needs solver='iterative'; got solver='lu'"):
+        differentiable_q(problem, jnp.zeros(20), solver="lu", reference=m)
+    with pytest.raises(ValueError, match=r"reference must be \(S, S\) = \(20, 20\); got \(5, 5\)"):
+        differentiable_q(problem, jnp.zeros(20), reference=m[:5, :5])
+
+
+def test_run_nuts_with_a_reference_policy_samples_the_same_posterior(rng):
+    """The same target with the potential's loops started from a policy's solution: the
+    posterior means of two runs agree within their Monte Carlo error (5 standard errors of
+    the difference, from the draws' bulk ESS)."""
+    import arviz as az
+
+    problem = _random_problem(rng, 20, 3, sparse=True)
+    demos = Demonstrations(states=rng.integers(0, 20, 40), actions=rng.integers(0, 3, 40))
+    kw = dict(num_warmup=200, num_samples=500, num_chains=2, prior="gaussian", alpha=3.0,
+              chain_method="sequential")  # fmt: skip
+    policy = np.asarray(jnp.argmax(optimal_q(problem, jnp.zeros(20)), axis=1))
+    runs = [run_nuts(problem, demos, rng_key=jax.random.key(s), reference_policy=p, **kw)
+            for s, p in ((0, None), (1, policy))]  # fmt: skip
+    means, ses = [], []
+    for run in runs:
+        x = run.reward
+        ess = np.asarray(az.ess(az.convert_to_dataset(x))["x"])
+        means.append(x.mean((0, 1)))
+        ses.append(x.std((0, 1)) / np.sqrt(ess))
+    z = np.abs(means[0] - means[1]) / np.hypot(*ses)
+    assert z.max() < 5.0, z.max()
+    with pytest.raises(ValueError, match="reference_policy needs solver='iterative'; got 'lu'"):
+        run_nuts(problem, demos, rng_key=jax.random.key(0), reference_policy=policy,
+                 solver="lu", **kw)  # fmt: skip

@@ -37,6 +37,17 @@ runs policy iteration from scratch or differentiates through a solver's iteratio
 
 The iterative solver is the default: its compiled gradient is the fastest of the three at
 100–256 states (``benchmarks/ess_nuts.py`` and the changelog give the figures).
+
+**A reference policy** (``reference=``, :func:`reference_evaluation`): where the posterior
+sits near one policy ``π̂`` (the optimal policy at the MAP reward, say), the iterative solver
+starts from that policy's value instead of a constant. ``reference`` is the (S, S) matrix
+``M̂ = (I − γ T_π̂)⁻¹``, factorised once; the forward pass starts at ``V₀ = M̂ R = V^π̂`` and the
+adjoint's Neumann iteration at ``w₀ = M̂ᵀ b``, which are exact where ``π̂`` is optimal for
+``R``. ``V^π̂`` satisfies ``B V^π̂ ≥ V^π̂`` (``B`` the Bellman optimality operator), so modified
+policy iteration still rises monotonically to ``V*``, and both loops keep their stopping
+tests: ``Q*`` and its derivative are the same functions of ``R`` (to the tolerance), reached
+in fewer sweeps. One (S, S) product each way replaces the sweeps that bring a constant start
+to the floating-point floor (see the changelog for the figures at the merge's 625 states).
 """
 
 from __future__ import annotations
@@ -48,11 +59,18 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jax.scipy.linalg import lu_factor, lu_solve
+from jax.scipy.sparse.linalg import bicgstab
 
 from birl.models.mdp import improvement_tolerance
 from birl.models.problem import Problem
 
-__all__ = ["EVALUATION_SWEEPS", "NUTS_SOLVERS", "differentiable_q", "expect_transpose"]
+__all__ = [
+    "EVALUATION_SWEEPS",
+    "NUTS_SOLVERS",
+    "differentiable_q",
+    "expect_transpose",
+    "reference_evaluation",
+]
 
 NUTS_SOLVERS = ("lu", "iterative")
 """The forward/adjoint solvers of :func:`differentiable_q`."""
@@ -110,9 +128,12 @@ def expect_transpose(problem: Problem, g):
 
 
 def _expect(problem: Problem, v):
-    """``(T v)[s, k]``, as :meth:`Problem.expect`; on a sparse problem a sum over the ``U``
-    neighbour slots (one fused elementwise kernel, faster on CPU than a batched product)."""
-    if problem._dense:
+    """``(T v)[s, k]``, as :meth:`Problem.expect`; on a sparse problem with few successors a
+    sum over the ``U`` neighbour slots (one fused elementwise kernel, faster on CPU than a
+    batched product there). With many successors (:func:`_dense_policy_rows`) the batched
+    product of :meth:`Problem.expect` (one gather of ``V``) is the faster: 177 against 293 µs
+    a sweep at the merge's 625 states (K = 15, U = 71)."""
+    if problem._dense or _dense_policy_rows(problem):
         return problem.expect(v)
     lt, nbr = problem.local_transition, problem.neighbours
     return sum(lt[:, :, u] * v[nbr[:, u]][:, None] for u in range(nbr.shape[1]))
@@ -172,7 +193,40 @@ def _tolerances(dtype, gamma, tol):
     return rtol, 4 * max(max_iter, 1) + 16
 
 
-def _value_iteration(problem: Problem, reward, rtol, max_iter):
+def reference_evaluation(problem: Problem, policy) -> np.ndarray:
+    """``M̂ = (I − γ T_π̂)⁻¹`` (S, S) for a deterministic policy ``π̂`` (S,) of action indices:
+    ``M̂ R`` is ``V^π̂`` for any reward ``R``. Factorised once in float64 on the host (O(S³));
+    the ``reference=`` of :func:`differentiable_q` (module docstring). Up to 4096 states.
+
+    >>> import numpy as np
+    >>> from birl.models import Problem
+    >>> T = np.zeros((2, 2, 2)); T[:, 0, 0] = 1.0; T[:, 1, 1] = 1.0
+    >>> m = reference_evaluation(Problem.from_tabular(T, gamma=0.5), np.array([1, 1]))
+    >>> m @ np.array([0.0, 1.0])  # V(1) = 1 / (1 − γ); V(0) = 0 + γ V(1)
+    array([1., 2.])
+    """
+    if not isinstance(problem, Problem):
+        raise TypeError(f"reference_evaluation needs a birl Problem; got {type(problem).__name__}")
+    n, k = problem.num_states, problem.num_actions
+    pol = np.asarray(policy)
+    if pol.shape != (n,) or not np.issubdtype(pol.dtype, np.integer):
+        raise ValueError(f"policy must be (S,) = ({n},) integer action indices; got shape "
+                         f"{pol.shape}, dtype {pol.dtype}")  # fmt: skip
+    if pol.min() < 0 or pol.max() >= k:
+        raise ValueError(f"policy's actions must lie in [0, {k}); got {pol.min()}..{pol.max()}")
+    if n > 4096:
+        raise ValueError(f"a reference evaluation is dense (S, S); S = {n} > 4096 states")
+    s = np.arange(n)
+    if problem._dense:
+        rows = np.asarray(problem.transition, np.float64)[s, pol]
+    else:
+        rows = np.zeros((n, n))
+        local = np.asarray(problem.local_transition, np.float64)[s, pol]
+        np.add.at(rows, (s[:, None], np.asarray(problem.neighbours)), local)
+    return np.linalg.inv(np.eye(n) - problem.gamma * rows)
+
+
+def _value_iteration(problem: Problem, reward, rtol, max_iter, reference=None):
     """``V ← max_k (R + γ T V)`` from ``V₀ = R / (1 − γ)`` until a sweep's change is below
     ``rtol · max|R| / (1 − γ)``; returns ``(V, Q = R + γ T V)``.
 
@@ -198,13 +252,13 @@ def _value_iteration(problem: Problem, reward, rtol, max_iter):
         return v_new, jnp.max(jnp.abs(v_new - v)), it + every
 
     if _dense_policy_rows(problem) and EVALUATION_SWEEPS > 0:
-        return _modified_policy_iteration(problem, reward, atol, max_iter)
-    v0 = reward / (1.0 - g)
+        return _modified_policy_iteration(problem, reward, atol, max_iter, reference)
+    v0 = reward / (1.0 - g) if reference is None else reference @ reward
     v, _, _ = lax.while_loop(cond, body, (v0, jnp.array(jnp.inf, reward.dtype), 0))
     return v, problem.q_values(reward, v)
 
 
-def _modified_policy_iteration(problem: Problem, reward, atol, max_iter):
+def _modified_policy_iteration(problem: Problem, reward, atol, max_iter, reference=None):
     """Forward pass of a sparse problem with many successors: a full sweep, then
     :data:`EVALUATION_SWEEPS` dense sweeps of the greedy policy's evaluation, until a full
     sweep changes ``V`` by at most ``atol``. Returns ``(V, Q = R + γ T V)``."""
@@ -215,15 +269,24 @@ def _modified_policy_iteration(problem: Problem, reward, atol, max_iter):
         return (c[1] > atol) & (c[2] < max_iter)
 
     def body(c):
-        v, _, it = c
+        v, _, it, pol, rows = c
         q = _q_values(problem, reward, v)
         v_new = jnp.max(q, axis=1)
-        rows = problem.transition[s, jnp.argmax(q, axis=1)]  # T_π, (S, S)
+        greedy = jnp.argmax(q, axis=1).astype(jnp.int32)
+        # T_π's (S, S) rows: a gather that costs as much as the sweep, so only when π changed
+        rows = lax.cond(jnp.any(greedy != pol), lambda: problem.transition[s, greedy],
+                        lambda: rows)  # fmt: skip
         w = lax.fori_loop(0, EVALUATION_SWEEPS, lambda _, w: reward + g * (rows @ w), v_new)
-        return w, jnp.max(jnp.abs(v_new - v)), it + 1 + EVALUATION_SWEEPS
+        return w, jnp.max(jnp.abs(v_new - v)), it + 1 + EVALUATION_SWEEPS, greedy, rows
 
-    v0 = jnp.full_like(reward, jnp.min(reward) / (1.0 - g))
-    v, _, _ = lax.while_loop(cond, body, (v0, jnp.array(jnp.inf, reward.dtype), 0))
+    if reference is None:
+        v0 = jnp.full_like(reward, jnp.min(reward) / (1.0 - g))
+    else:  # V^π̂: B V^π̂ ≥ V^π̂, a start from which the iterates still rise to V*
+        v0 = reference @ reward
+    n = problem.num_states
+    start = (v0, jnp.array(jnp.inf, reward.dtype), 0, jnp.full(n, -1, jnp.int32),
+             jnp.zeros((n, n), reward.dtype))  # fmt: skip
+    v = lax.while_loop(cond, body, start)[0]
     return v, problem.q_values(reward, v)
 
 
@@ -259,9 +322,10 @@ def _lu_forward(problem: Problem, reward, rtol, max_iter):
     return q, (pol, factors)
 
 
-def _neumann_adjoint(problem: Problem, policy, b, rtol, max_iter, inverse=None):
+def _neumann_adjoint(problem: Problem, policy, b, rtol, max_iter, inverse=None, reference=None):
     """``w = (I − γ T_π)⁻ᵀ b`` by ``w ← b + γ T_πᵀ w`` until a sweep's change is below
-    ``rtol · max|w|`` (checked as often as value iteration checks)."""
+    ``rtol · max|w|`` (checked as often as value iteration checks), from ``b`` or, with a
+    reference evaluation ``M̂``, from ``M̂ᵀ b`` (a contraction converges from any start)."""
     every = _sweeps_per_check(problem)
     rows = _policy_rows(problem, policy)
     g = problem.gamma
@@ -280,11 +344,19 @@ def _neumann_adjoint(problem: Problem, policy, b, rtol, max_iter, inverse=None):
         w_new = sweep(w)
         return w_new, jnp.max(jnp.abs(w_new - w)), it + every
 
-    w, _, _ = lax.while_loop(cond, body, (b, jnp.array(jnp.inf, b.dtype), 0))
+    w0 = b if reference is None else b @ reference
+    if _dense_policy_rows(problem):
+        # BiCGSTAB on (I − γ T_π)ᵀ w = b first (1.7 against 4.8 ms at the merge's 625 states,
+        # a residual a sixth of the Neumann loop's); the Neumann loop after it keeps the
+        # stopping test, so a Krylov breakdown costs sweeps, never accuracy
+        w0 = bicgstab(lambda w: w - g * _policy_matvec_t(problem, rows, w), b, x0=w0,
+                      tol=rtol, maxiter=max_iter)[0]  # fmt: skip
+    w, _, _ = lax.while_loop(cond, body, (w0, jnp.array(jnp.inf, b.dtype), 0))
     return w
 
 
-def differentiable_q(problem: Problem, reward, *, solver: str = "iterative", tol=None):
+def differentiable_q(problem: Problem, reward, *, solver: str = "iterative", tol=None,
+                     reference=None):  # fmt: skip
     """``Q*(s, k; R)`` of shape (S, K), differentiable in ``R`` by the implicit-function theorem.
 
     Parameters
@@ -303,6 +375,10 @@ def differentiable_q(problem: Problem, reward, *, solver: str = "iterative", tol
     tol : float, optional
         Relative tolerance of the iterations (default 1e-6 in float32, 1e-12 in float64; never
         below 8 ulps).
+    reference : array (S, S), optional
+        :func:`reference_evaluation` of a policy the posterior sits near: the iterative
+        solver starts its forward and adjoint loops from that policy's solution (module
+        docstring) — the same ``Q*`` and derivative, in fewer sweeps. Not with ``"lu"``.
 
     Returns
     -------
@@ -336,6 +412,13 @@ def differentiable_q(problem: Problem, reward, *, solver: str = "iterative", tol
         )
     rtol, max_iter = _tolerances(reward.dtype, problem.gamma, tol)
     g = problem.gamma
+    if reference is not None:
+        if solver != "iterative":
+            raise ValueError(f"reference= needs solver='iterative'; got solver={solver!r}")
+        if jnp.shape(reference) != (problem.num_states,) * 2:
+            raise ValueError(f"reference must be (S, S) = ({problem.num_states}, "
+                             f"{problem.num_states}); got {jnp.shape(reference)}")  # fmt: skip
+        reference = jnp.asarray(reference, reward.dtype)
 
     @jax.custom_vjp
     def q_star(r):
@@ -356,12 +439,12 @@ def differentiable_q(problem: Problem, reward, *, solver: str = "iterative", tol
         inverse = _inverse_neighbours(problem) if gathers else None
 
         def fwd(r):
-            _, q = _value_iteration(problem, r, rtol, max_iter)
+            _, q = _value_iteration(problem, r, rtol, max_iter, reference)
             return q, jnp.argmax(q, axis=1).astype(jnp.int32)
 
         def bwd(policy, ct):
             b = g * expect_transpose(problem, ct)
-            w = _neumann_adjoint(problem, policy, b, rtol, max_iter, inverse)
+            w = _neumann_adjoint(problem, policy, b, rtol, max_iter, inverse, reference)
             return (jnp.sum(ct, axis=1) + w,)
 
     q_star.defvjp(fwd, bwd)

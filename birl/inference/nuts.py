@@ -28,7 +28,12 @@ from numpyro.infer.hmc import hmc
 from numpyro.infer.util import initialize_model
 
 from birl.inference import implicit_q
-from birl.inference.implicit_q import NUTS_SOLVERS, differentiable_q, expect_transpose
+from birl.inference.implicit_q import (
+    NUTS_SOLVERS,
+    differentiable_q,
+    expect_transpose,
+    reference_evaluation,
+)
 from birl.inference.laplace import given_start_and_mass
 from birl.models.demonstrations import Demonstrations
 from birl.models.likelihood import birl_model
@@ -66,13 +71,22 @@ def available_cores() -> int:
 
 
 # --------------------------------------------------------------------------- model
-def nuts_model(problem: Problem, demos: Demonstrations, *, solver: str = "iterative", **kwargs):
+def nuts_model(problem: Problem, demos: Demonstrations, reference=None, *,
+               solver: str = "iterative", **kwargs):  # fmt: skip
     """:func:`birl.models.birl_model` with ``q_fn=differentiable_q`` (for ``NUTS`` or ``HMC``).
 
     ``kwargs`` are the model's (``prior``, ``r_max``, ``sigma``, ``alpha``, ``gp``);
-    ``solver`` is :func:`differentiable_q`'s.
+    ``solver`` and ``reference`` (an (S, S) :func:`~birl.inference.implicit_q.
+    reference_evaluation`, a model argument so that it may be traced) are
+    :func:`differentiable_q`'s.
     """
-    return birl_model(problem, demos, q_fn=partial(differentiable_q, solver=solver), **kwargs)
+    q_fn = partial(differentiable_q, solver=solver, reference=reference)
+    return birl_model(problem, demos, q_fn=q_fn, **kwargs)
+
+
+def _model_args(traced) -> tuple:
+    """The model's dynamic arguments: ``(demos,)`` or ``(demos, reference)``."""
+    return traced if isinstance(traced, tuple) else (traced,)
 
 
 @jax.tree_util.register_pytree_node_class
@@ -198,7 +212,7 @@ def _nuts_binder(problem, model_kwargs, settings, traced, rng_key):
     num_warmup, _, target, depth, dense, solver, radius, _ = settings
     model = partial(nuts_model, problem, solver=solver, **model_kwargs)
     info, potential_fn_gen, postprocess_fn, _ = initialize_model(
-        rng_key, model, model_args=(traced,), dynamic_args=True
+        rng_key, model, model_args=_model_args(traced), dynamic_args=True
     )
     init_kernel, sample_kernel = hmc(potential_fn_gen=potential_fn_gen, algo="NUTS")
     prototype = info.z
@@ -207,7 +221,7 @@ def _nuts_binder(problem, model_kwargs, settings, traced, rng_key):
 
 def _bind(init_kernel, sample_kernel, postprocess_fn, prototype, settings, demos):
     num_warmup, _, target, depth, dense, _, radius, (given_start, given_mass) = settings
-    args = (demos,)
+    args = _model_args(demos)
 
     def init(start):
         # ``start``: a chain's key, or with a given start or mass ``(key, z0, mass)`` (the
@@ -243,7 +257,7 @@ def _bind(init_kernel, sample_kernel, postprocess_fn, prototype, settings, demos
         new = sample_kernel(state._replace(rng_key=key), model_args=args)
         return new, NUTSInfo(new.accept_prob, new.diverging, new.num_steps, new.energy)
 
-    constrain = postprocess_fn(demos)
+    constrain = postprocess_fn(*args)
     return NUTSAlgorithm(init, step, lambda state: constrain(state.z))
 
 
@@ -394,6 +408,7 @@ def run_nuts(
     chain_method: str = "parallel",
     init_params=None,
     inverse_mass_matrix=None,
+    reference_policy=None,
 ) -> NUTSRun:
     """NUTS on the BIRL posterior (numpyro's NUTS kernel), compiled end to end.
 
@@ -450,6 +465,11 @@ def run_nuts(
         and takes the leapfrog steps a draw from the tree-depth cap to a few dozen where the
         likelihood's curvature spans orders of magnitude (the on-ramp merge). Not with a
         hyperprior on ``alpha`` (the mass covers the reward only).
+    reference_policy : array (S,) of action indices, optional
+        A policy the posterior sits near (the Laplace approximation's ``policy``): the
+        potential's value and adjoint iterations start from its solution
+        (:func:`~birl.inference.implicit_q.reference_evaluation`), the same target in fewer
+        sweeps (the changelog has the figures). Needs ``solver="iterative"``.
 
     Returns
     -------
@@ -502,6 +522,11 @@ def run_nuts(
     if chain_method not in CHAIN_METHODS:
         raise ValueError(f"unknown chain_method {chain_method!r}; expected one of {CHAIN_METHODS}")
     traced = _traced_demos(problem, demos)
+    if reference_policy is not None:
+        if solver != "iterative":
+            raise ValueError(f"reference_policy needs solver='iterative'; got {solver!r}")
+        m = reference_evaluation(problem, reference_policy)
+        traced = (traced, jnp.asarray(m, problem.transition.dtype))
     model_kwargs = dict(prior=prior, r_max=r_max, sigma=sigma, alpha=alpha, gp=gp)
     start, mass = given_start_and_mass(problem, init_params, inverse_mass_matrix,
                                        int(num_chains), alpha, continue_from)  # fmt: skip

@@ -90,12 +90,13 @@ def highway_fit(
     warmup: int = typer.Option(200, min=0, metavar="N", help="warm-up iterations per chain"),
     chains: int = typer.Option(4, min=2, metavar="N", help="chains per fold"),
     sampler: str = typer.Option(
-        "policywalk",
+        "nuts",
         metavar="NAME",
-        help="policywalk (default): PolicyWalk under the uniform prior (--warmup, --samples, "
-        "--max-samples; minutes, and it does not converge on 625 states); nuts: NUTS under the "
-        "GP prior with the Laplace mass (--nuts-warmup, --nuts-samples, extended until "
-        "converged or --nuts-max-samples; about an hour a fold on 2 cores; it converges)",
+        help="nuts (default): NUTS under the GP prior with the Laplace mass (--nuts-warmup, "
+        "--nuts-samples, extended until converged or --nuts-max-samples; about 20 minutes a "
+        "fold of 76 training scenarios on 2 cores; it converges); policywalk: PolicyWalk under "
+        "the uniform prior (--warmup, --samples, --max-samples; minutes, and it does not "
+        "converge on 625 states)",
     ),
     nuts_warmup: int = typer.Option(150, min=0, metavar="N", help="NUTS warm-up per chain"),
     nuts_samples: int = typer.Option(400, min=4, metavar="N", help="NUTS draws per chain"),
@@ -103,10 +104,18 @@ def highway_fit(
         None,
         min=4,
         metavar="N",
-        help="cap on the NUTS draws per chain (default 4 × --nuts-samples)",
+        help="cap on the NUTS draws per chain (default 8 × --nuts-samples); a rerun with a "
+        "larger cap resamples only the folds that stopped at theirs unconverged (--resume)",
     ),
     smooth: bool | None = typer.Option(None, "--smooth/--no-smooth", help=_SMOOTH_HELP),
     progress: bool = typer.Option(True, help="show a progress bar while sampling"),
+    resume: bool = typer.Option(
+        True,
+        "--resume/--no-resume",
+        help="load the folds already sampled into OUT/checkpoints by a run of the same data "
+        "and settings (each fold's posterior is saved there when its chains finish); "
+        "--no-resume samples every fold again",
+    ),
 ):
     """Learn A's reward out of sample: K folds of risk-prone merge scenarios, one BIRL
     posterior per fold from its training scenarios, every method (BIRL, IDM, behaviour
@@ -142,7 +151,7 @@ def highway_fit(
         nuts = {}
         if sampler == "nuts":  # NUTS on the merge: the GP prior, the Laplace mass
             nuts = dict(prior="gp", nuts_mass="laplace", nuts_warmup=nuts_warmup,
-                        nuts_samples=nuts_samples, nuts_max_samples=4 * nuts_samples
+                        nuts_samples=nuts_samples, nuts_max_samples=8 * nuts_samples
                         if nuts_max_samples is None else nuts_max_samples)  # fmt: skip
         birl = DrivingBIRLConfig(
             num_warmup=warmup,
@@ -158,7 +167,7 @@ def highway_fit(
         try:
             result = crossvalidate_highway(
                 paths, folds=folds, seed=seed, birl=birl, max_scenarios=max_scenarios,
-                smooth=smooth,
+                smooth=smooth, checkpoint=out / "checkpoints", resume=resume,
             )  # fmt: skip
         except (EOFError, OSError, zlib.error) as err:
             raise InputError(str(err)) from err

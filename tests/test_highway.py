@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 import pandas as pd
@@ -465,3 +467,64 @@ def test_crossvalidation_fits_nothing_on_held_out_scenarios(monkeypatch, tmp_pat
         assert (tmp_path / "r" / f"{name}.csv").exists()
     assert page.name == "index.html" and "NOT" in page.read_text()
     assert (tmp_path / "r" / "reward_map.png").exists()
+
+
+def test_fold_checkpoints_resume_and_are_keyed(monkeypatch, tmp_path, capsys):
+    """A fold's posterior is saved when it finishes and loaded by a rerun of the same fold;
+    other demonstrations, another key or ``resume=False`` sample again; an unreadable file
+    warns and is replaced."""
+    import birl.experiments.driving as drv
+    from birl.models import Demonstrations, Problem
+
+    calls = []
+
+    converged = [True]
+
+    def fake_fit(problem, demos, key, *, config, label):
+        calls.append(label)
+        z = np.full(problem.num_states, float(len(calls)))
+        n = config.num_samples if converged[0] else config.max_samples
+        return BIRLFit(draws=z[None, None], reward_mean=z, reward_std=z, q=z[:, None],
+                       policy=z.astype(int), action=z, boltzmann_action=z, sample_stats={},
+                       wall_s=1.0, alpha=1.0,
+                       convergence=dict(converged=converged[0], num_samples=n))  # fmt: skip
+
+    monkeypatch.setattr(drv, "fit_birl", fake_fit)
+
+    def fit(key, cfg, demos, resume=True):
+        return drv.checkpointed_fit(tmp_path, "fold0", problem, demos, key, config=cfg,
+                                    label="f", resume=resume)  # fmt: skip
+
+    t = np.zeros((3, 2, 3))
+    t[:, 0, 0] = t[:, 1, 2] = 1.0
+    problem = Problem.from_tabular(t)
+    demos = Demonstrations(states=np.array([0, 1, 2]), actions=np.array([1, 1, 0]))
+    cfg = DrivingBIRLConfig(progress=False)
+    key = jax.random.key(0)
+    first = fit(key, cfg, demos)
+    (saved,) = tmp_path.glob("fold0-*.pkl")
+    again = fit(key, cfg, demos)
+    assert len(calls) == 1 and np.array_equal(again.reward_mean, first.reward_mean)
+    # progress is not part of the key; the chains' key and the demonstrations are
+    fit(key, DrivingBIRLConfig(), demos)
+    assert len(calls) == 1
+    fit(jax.random.key(1), cfg, demos)
+    other = Demonstrations(states=np.array([0, 1, 2]), actions=np.array([1, 0, 0]))
+    fit(key, cfg, other)
+    assert len(calls) == 3 and len(list(tmp_path.glob("fold0-*.pkl"))) == 3
+    refit = fit(key, cfg, demos, resume=False)
+    assert len(calls) == 4 and refit.reward_mean[0] == 4.0
+    saved.write_bytes(b"not a pickle")
+    fit(key, cfg, demos)
+    assert len(calls) == 5 and "unreadable checkpoint" in capsys.readouterr().err
+    assert fit(key, cfg, demos).reward_mean[0] == 5
+    # the caps are checked, not keyed: a converged fit serves a larger cap; an unconverged
+    # one (stopped at its cap) only its own cap
+    assert fit(key, dataclasses.replace(cfg, max_samples=2 * cfg.max_samples), demos)
+    assert len(calls) == 5
+    converged[0] = False
+    fit(key, cfg, demos, resume=False)
+    assert len(calls) == 6 and fit(key, cfg, demos).reward_mean[0] == 6
+    bigger = dataclasses.replace(cfg, max_samples=2 * cfg.max_samples)
+    assert fit(key, bigger, demos).reward_mean[0] == 7
+    assert len(list(tmp_path.glob("fold0-*.pkl"))) == 3  # the same key: replaced

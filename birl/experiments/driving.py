@@ -22,10 +22,12 @@ module level.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -39,6 +41,7 @@ __all__ = [
     "BIRL_METHODS",
     "BIRLFit",
     "DrivingBIRLConfig",
+    "checkpointed_fit",
     "fit_birl",
     "policy_actions",
     "thinning_for",
@@ -413,12 +416,13 @@ def _fit_nuts(problem: Problem, demos: Demonstrations, rng_key, config: DrivingB
                                     alpha=config.alpha)  # fmt: skip
         seed = int(jax.random.randint(rng_key, (), 0, 2**31 - 1))
         whitened = dict(init_params=laplace_start(lap, config.num_chains, seed),
-                        inverse_mass_matrix=lap.covariance)  # fmt: skip
+                        inverse_mass_matrix=lap.covariance,
+                        reference_policy=lap.policy)  # fmt: skip
         laplace_note = (
             f"; fixed mass H^-1 of the Laplace approximation at the MAP ({lap.iterations} "
             f"L-BFGS iterations, Hessian eigenvalues {lap.eigenvalues[0]:.3g} to "
             f"{lap.eigenvalues[1]:.3g}, {lap.floored} floored at the prior's), starts from its "
-            f"draws x2 ({lap.wall_s:.0f} s)"
+            f"draws x2, the potential's solves started from the MAP's policy ({lap.wall_s:.0f} s)"
         )
         if config.progress:
             print(f"{label}: Laplace approximation{laplace_note[1:]}", file=sys.stderr,
@@ -496,3 +500,94 @@ def _finish(problem: Problem, config: DrivingBIRLConfig, draws, stats, wall, con
                    sample_stats=stats, wall_s=wall, alpha=config.alpha,
                    predictive_action=predictive, convergence=convergence,
                    acceptance_rate=acceptance_rate, solver_calls=solver_calls)  # fmt: skip
+
+
+def _fit_key(problem, demos, key, config: DrivingBIRLConfig) -> str:
+    """A hash of everything :func:`fit_birl`'s result depends on (progress aside)."""
+    import hashlib
+
+    import jax
+
+    h = hashlib.sha256()
+    arrays = [v for _, v in sorted(vars(problem).items()) if isinstance(v, np.ndarray | jax.Array)]
+    for x in (*arrays, demos.states, demos.actions, jax.random.key_data(key)):
+        x = np.ascontiguousarray(np.asarray(x))
+        h.update(f"{x.shape}{x.dtype}".encode() + x.tobytes())
+    settings = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)
+                if f.name not in _NOT_KEYED}  # fmt: skip
+    h.update(repr((problem.gamma, problem.sigma, problem.action_space, settings)).encode())
+    return h.hexdigest()[:16]
+
+
+_NOT_KEYED = ("progress", "max_samples", "nuts_max_samples")
+"""Settings a saved fit's key leaves out: the caps are checked on loading instead
+(:func:`_fits_cap`), so a fit that converged under one cap is reused under a larger one."""
+
+
+def _cap(config: DrivingBIRLConfig) -> int:
+    return int(config.nuts_max_samples if config.sampler == "nuts" else config.max_samples)
+
+
+def _fits_cap(fit: BIRLFit, config: DrivingBIRLConfig) -> bool:
+    """Whether ``fit`` is what ``config`` would sample: chains extended until converged stop
+    at the first check that converges, or at the cap; so a converged fit of ``n`` draws per
+    chain is the same under any cap ``≥ n`` (continuation is exact), an unconverged one only
+    under its own cap."""
+    c = fit.convergence
+    if c is None or (config.sampler != "nuts" and not config.converge):
+        return True  # fixed-length chains: no cap
+    n = int(c["num_samples"])
+    return n <= _cap(config) if c["converged"] else n == _cap(config)
+
+
+def checkpointed_fit(
+    folder,
+    name: str,
+    problem: Problem,
+    demos: Demonstrations,
+    rng_key,
+    *,
+    config: DrivingBIRLConfig,
+    label: str = "BIRL",
+    resume: bool = True,
+):
+    """:func:`fit_birl`, saved to ``folder/{name}-{key}.pkl`` when it finishes and loaded from
+    there by a later call with ``resume`` (the default); ``folder=None`` only fits.
+
+    ``key`` hashes everything the fit depends on: the problem's arrays, γ and action space,
+    the demonstrations, ``rng_key`` and ``config`` (``progress`` and the caps on the chains'
+    length aside), so a file of other inputs is never loaded; a saved fit that converged
+    within the cap is loaded, one that stopped unconverged only under the same cap (a larger
+    cap samples again). An unreadable file warns and is replaced. The files are this
+    package's own pickles (written atomically): never load a folder from an untrusted source.
+    """
+    import pickle
+
+    if folder is None:
+        return fit_birl(problem, demos, rng_key, config=config, label=label)
+    from birl.storage import atomic_write
+
+    path = Path(folder) / f"{name}-{_fit_key(problem, demos, rng_key, config)}.pkl"
+    if resume and path.is_file():
+        try:
+            with open(path, "rb") as f:
+                fit = pickle.load(f)
+            if isinstance(fit, BIRLFit) and _fits_cap(fit, config):
+                if config.progress:
+                    print(f"{label}: loaded from {path}", file=sys.stderr, flush=True)
+                return fit
+            if isinstance(fit, BIRLFit) and config.progress:
+                print(f"{label}: {path} stopped at its cap of {fit.convergence['num_samples']} "
+                      f"draws per chain, unconverged; sampling again with a cap of "
+                      f"{_cap(config)}", file=sys.stderr, flush=True)  # fmt: skip
+        except (OSError, EOFError, pickle.UnpicklingError, AttributeError) as err:
+            print(f"warning: {path}: unreadable checkpoint ({err}); fitting again",
+                  file=sys.stderr, flush=True)  # fmt: skip
+    fit = fit_birl(problem, demos, rng_key, config=config, label=label)
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            pickle.dump(fit, f, protocol=pickle.HIGHEST_PROTOCOL)
+
+    atomic_write(path, write)
+    return fit

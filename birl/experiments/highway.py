@@ -59,6 +59,7 @@ from birl.experiments.driving import (
     BIRL_METHODS,
     BIRLFit,
     DrivingBIRLConfig,
+    checkpointed_fit,
     fit_birl,
     thinning_for,
 )
@@ -434,7 +435,8 @@ def crossvalidate_highway(data, *, folds: int = 5, seed: int = 0,
                           config: HighwayConfig | None = None,
                           window_s: tuple[float, float] | None = (-15.0, 15.0),
                           max_scenarios: int | None = None, smooth: bool | None = None,
-                          idm_starts: int = 1) -> HighwayCVResult:  # fmt: skip
+                          idm_starts: int = 1, checkpoint=None,
+                          resume: bool = True) -> HighwayCVResult:  # fmt: skip
     """K-fold leave-scenarios-out evaluation of BIRL and the baselines on the merge.
 
     Parameters
@@ -456,6 +458,17 @@ def crossvalidate_highway(data, *, folds: int = 5, seed: int = 0,
         Use only the longest risk-prone scenarios (tests and quick runs).
     idm_starts : int
         Starts of IDM's trajectory least squares.
+    checkpoint : path, optional
+        A folder for each fold's posterior (``fold{k}-{key}.pkl``, written atomically when
+        the fold's chains finish): a rerun with the same data, folds, seed and configs loads
+        the folds it finds and samples only the others, so a killed run (an hour a fold
+        with NUTS) resumes where it stopped. ``key`` hashes everything the fold's fit
+        depends on (its demonstrations, transition tensor, prior settings, chains' key and
+        sampler configuration, progress aside); a file of another key is ignored. The files
+        are this package's own pickles: do not load a folder from an untrusted source.
+    resume : bool
+        Load the folds found in ``checkpoint`` (default); ``False`` samples every fold again
+        and replaces their files.
 
     Returns
     -------
@@ -490,8 +503,10 @@ def crossvalidate_highway(data, *, folds: int = 5, seed: int = 0,
                                     rng=np.random.default_rng(seed + k))  # fmt: skip
         demos = pooled_demonstrations([arrays[s] for s in train], hold=config.hold,
                                       binning=model.binning)  # fmt: skip
-        fit = fit_birl(model.problem, demos, keys[k], config=birl,
-                       label=f"merge BIRL fold {k + 1}/{folds}")  # fmt: skip
+        label = f"merge BIRL fold {k + 1}/{folds}"
+        fit = (fit_birl(model.problem, demos, keys[k], config=birl, label=label)
+               if checkpoint is None else checkpointed_fit(checkpoint, f"fold{k}", model.problem,
+               demos, keys[k], config=birl, label=label, resume=resume))  # fmt: skip
         idm = calibrate_idm([merge_episode(arrays[s], merge_lane=lane, id=s) for s in train],
                             units="ft", num_starts=idm_starts, seed=seed + k)  # fmt: skip
         bc = BehaviourCloning.fit(demos.states, demos.actions, num_states=model.binning.num_states)

@@ -65,28 +65,35 @@ def expectation_table(result) -> pd.DataFrame:
 
 def state_table(result) -> pd.DataFrame:
     """One row per fold × state: posterior mean and sd, rank-normalised R-hat, bulk ESS and
-    the training demonstrations in the state (0: the prior alone informs it)."""
+    the training demonstrations in the state (0: the prior alone informs it); R-hat and bulk
+    ESS also of the centred reward ``R − mean_s R`` (``_centred``), which is what a NUTS fit
+    is judged on: ``Q*(R + c) = Q*(R) + c/(1 − γ)``, so only the prior pins the constant."""
     from birl.inference.convergence import ess_bulk, rank_normalised_rhat
 
     parts = []
     for k, (fit, visits) in enumerate(zip(result.fits, result.visits)):
+        centred = fit.draws - fit.draws.mean(-1, keepdims=True)
         with np.errstate(invalid="ignore", divide="ignore"):
             rhat, ess = rank_normalised_rhat(fit.draws), ess_bulk(fit.draws)
+            rhat_c, ess_c = rank_normalised_rhat(centred), ess_bulk(centred)
         parts.append(pd.DataFrame(dict(fold=k, state=np.arange(fit.reward_mean.size),
                                        demonstrations=visits, mean=fit.reward_mean,
-                                       sd=fit.reward_std, r_hat=rhat, ess_bulk=ess)))  # fmt: skip
+                                       sd=fit.reward_std, r_hat=rhat, ess_bulk=ess,
+                                       r_hat_centred=rhat_c, ess_bulk_centred=ess_c)))  # fmt: skip
     return pd.concat(parts, ignore_index=True)
 
 
 def fold_diagnostics(states: pd.DataFrame) -> pd.DataFrame:
     """Per fold: median R-hat, and worst R-hat and least bulk ESS over the demonstrated
-    states (:func:`state_table`) beside those over all states."""
+    states (:func:`state_table`; raw and centred) beside those over all states."""
     rows = []
     for k, g in states.groupby("fold"):
         v = g.loc[g["demonstrations"] > 0]
         rows.append(dict(fold=k, rhat_median=float(g["r_hat"].median()),
                          rhat_max_visited=float(v["r_hat"].max()),
                          ess_bulk_min_visited=float(v["ess_bulk"].min()),
+                         rhat_max_visited_centred=float(v["r_hat_centred"].max()),
+                         ess_bulk_min_visited_centred=float(v["ess_bulk_centred"].min()),
                          visited_states=len(v)))  # fmt: skip
     return pd.DataFrame(rows)
 

@@ -460,12 +460,10 @@ def crossvalidate_highway(data, *, folds: int = 5, seed: int = 0,
         Starts of IDM's trajectory least squares.
     checkpoint : path, optional
         A folder for each fold's posterior (``fold{k}-{key}.pkl``, written atomically when
-        the fold's chains finish): a rerun with the same data, folds, seed and configs loads
-        the folds it finds and samples only the others, so a killed run (an hour a fold
-        with NUTS) resumes where it stopped. ``key`` hashes everything the fold's fit
-        depends on (its demonstrations, transition tensor, prior settings, chains' key and
-        sampler configuration, progress aside); a file of another key is ignored. The files
-        are this package's own pickles: do not load a folder from an untrusted source.
+        the fold's chains finish, by :func:`~birl.experiments.driving.checkpointed_fit`,
+        whose docstring gives the key and the rule for the caps): a rerun with the same
+        data, folds, seed and configs loads the folds it finds and samples only the others,
+        so a killed run (about 20 minutes a fold with NUTS) resumes where it stopped.
     resume : bool
         Load the folds found in ``checkpoint`` (default); ``False`` samples every fold again
         and replaces their files.

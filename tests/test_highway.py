@@ -405,6 +405,7 @@ def test_scenario_folds():
 def test_crossvalidation_fits_nothing_on_held_out_scenarios(monkeypatch, tmp_path):
     """Every scenario is scored once, by a fold whose bins, reward, IDM and behaviour cloning
     saw none of its frames; the report has its tables, figures and index."""
+    import birl.experiments.driving as drv
     import birl.experiments.highway as hw
     from birl.experiments.highway_report import write_highway_report
 
@@ -412,7 +413,8 @@ def test_crossvalidation_fits_nothing_on_held_out_scenarios(monkeypatch, tmp_pat
     ids = set(abc.risk_prone.scenarios["scenario_id"])
     assert len(ids) == 6
     seen = dict(model=[], idm=[], demos=[], bc=[])
-    build, idm, fit, bc = hw.build_highway_model, hw.calibrate_idm, hw.fit_birl, hw.BehaviourCloning
+    build, idm, bc = hw.build_highway_model, hw.calibrate_idm, hw.BehaviourCloning
+    fit = drv.fit_birl  # what checkpointed_fit calls, with a folder or without
 
     def spy_build(traj, **kw):
         seen["model"].append(set(traj["scenario_id"]))
@@ -433,8 +435,9 @@ def test_crossvalidation_fits_nothing_on_held_out_scenarios(monkeypatch, tmp_pat
             return bc.fit(states, actions, **kw)
 
     for name, spy in dict(build_highway_model=spy_build, calibrate_idm=spy_idm,
-                          fit_birl=spy_fit, BehaviourCloning=SpyBC).items():  # fmt: skip
+                          BehaviourCloning=SpyBC).items():  # fmt: skip
         monkeypatch.setattr(hw, name, spy)
+    monkeypatch.setattr(drv, "fit_birl", spy_fit)
     tiny = DrivingBIRLConfig(num_warmup=5, num_samples=8, max_samples=8, thinning=2,
                              num_chains=2, predictive_draws=2, progress=False)  # fmt: skip
     cfg = small_config()

@@ -502,9 +502,8 @@ def crossvalidate_highway(data, *, folds: int = 5, seed: int = 0,
         demos = pooled_demonstrations([arrays[s] for s in train], hold=config.hold,
                                       binning=model.binning)  # fmt: skip
         label = f"merge BIRL fold {k + 1}/{folds}"
-        fit = (fit_birl(model.problem, demos, keys[k], config=birl, label=label)
-               if checkpoint is None else checkpointed_fit(checkpoint, f"fold{k}", model.problem,
-               demos, keys[k], config=birl, label=label, resume=resume))  # fmt: skip
+        fit = checkpointed_fit(checkpoint, f"fold{k}", model.problem, demos, keys[k],
+                               config=birl, label=label, resume=resume)  # fmt: skip
         idm = calibrate_idm([merge_episode(arrays[s], merge_lane=lane, id=s) for s in train],
                             units="ft", num_starts=idm_starts, seed=seed + k)  # fmt: skip
         bc = BehaviourCloning.fit(demos.states, demos.actions, num_states=model.binning.num_states)

@@ -105,7 +105,7 @@ def highway_fit(
         min=4,
         metavar="N",
         help="cap on the NUTS draws per chain (default 8 × --nuts-samples); a rerun with a "
-        "larger cap resamples only the folds that stopped at theirs unconverged (--resume)",
+        "larger cap extends the chains of the folds that stopped at theirs unconverged (--resume)",
     ),
     smooth: bool | None = typer.Option(None, "--smooth/--no-smooth", help=_SMOOTH_HELP),
     progress: bool = typer.Option(True, help="show a progress bar while sampling"),

@@ -579,6 +579,54 @@ def test_fit_birl_by_nuts_is_judged_on_the_centred_reward():
     with pytest.warns(UserWarning, match="NOT CONVERGED"):
         first = fit_birl(problem, demos, jax.random.key(1), config=short)
     np.testing.assert_array_equal(first.draws, fit.draws[:, :20])
+    # a capped fit keeps its chains, and resume= extends them to the larger cap: the fit of
+    # one call with that cap (its draws, stats, verdict and policies), its wall time summed
+    assert first.nuts_run is not None and first.nuts_run.num_samples == 20
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):
+        more = fit_birl(problem, demos, jax.random.key(1), config=cfg, resume=first)
+    np.testing.assert_array_equal(more.draws, fit.draws)
+    np.testing.assert_array_equal(more.sample_stats["num_steps"], fit.sample_stats["num_steps"])
+    assert more.convergence["rhat_max"] == c["rhat_max"] and more.wall_s > first.wall_s
+    np.testing.assert_array_equal(more.predictive_action, fit.predictive_action)
+    with pytest.raises(ValueError, match="NUTS fit that stopped unconverged"):
+        fit_birl(problem, demos, jax.random.key(1), config=cfg,
+                 resume=dataclasses.replace(first, nuts_run=None))  # fmt: skip
+
+
+@pytest.mark.slow
+def test_checkpointed_nuts_fit_extends_its_chains_under_a_larger_cap(tmp_path, capsys):
+    """A fold saved at its cap is extended, not resampled, when the cap grows: the result is
+    the uninterrupted fit's; a smaller cap's file stays what it was."""
+    import dataclasses
+
+    import jax
+
+    from birl.domains.carfollowing import (
+        build_carfollowing_model,
+        fit_binning,
+        load_segments,
+        segment_demonstrations,
+    )
+    from birl.experiments.driving import DrivingBIRLConfig, checkpointed_fit, fit_birl
+
+    seg = load_segments(few_pairs(3, seconds=12.0), min_segment_s=5.0)
+    config = dataclasses.replace(CarFollowingConfig(min_segment_s=5.0), binning=fit_binning(seg))
+    problem, _ = build_carfollowing_model(seg, config=config, rng=np.random.default_rng(0))
+    demos = segment_demonstrations(seg, config)
+    cfg = DrivingBIRLConfig(sampler="nuts", prior="gp", nuts_warmup=20, nuts_samples=10,
+                            nuts_max_samples=10, max_tree_depth=3, predictive_draws=0,
+                            ess_min=1e9)  # fmt: skip
+    key = jax.random.key(2)
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):
+        checkpointed_fit(tmp_path, "f", problem, demos, key, config=cfg, label="f")
+    bigger = dataclasses.replace(cfg, nuts_max_samples=40)
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):
+        more = checkpointed_fit(tmp_path, "f", problem, demos, key, config=bigger, label="f")
+    assert "extending its chains with a cap of 40" in capsys.readouterr().err
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):
+        whole = fit_birl(problem, demos, key, config=dataclasses.replace(bigger, progress=False))
+    np.testing.assert_array_equal(more.draws, whole.draws)
+    assert more.convergence["num_samples"] == 40 and len(list(tmp_path.glob("f-*.pkl"))) == 1
 
 
 @pytest.mark.parametrize("args, message", [

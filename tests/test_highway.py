@@ -483,7 +483,7 @@ def test_fold_checkpoints_resume_and_are_keyed(monkeypatch, tmp_path, capsys):
 
     converged = [True]
 
-    def fake_fit(problem, demos, key, *, config, label):
+    def fake_fit(problem, demos, key, *, config, label, resume=None):
         calls.append(label)
         z = np.full(problem.num_states, float(len(calls)))
         n = config.num_samples if converged[0] else config.max_samples

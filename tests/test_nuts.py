@@ -301,6 +301,33 @@ def test_run_nuts_until_converged_doubles_to_the_cap_and_warns():
         run_nuts_until_converged(problem, demos, num_samples=20, max_samples=10, **kw)
 
 
+def test_run_nuts_until_converged_resumes_a_capped_run_exactly():
+    """``resume=``: a run stopped at the cap of 40 and extended to 160 gives the draws,
+    checks and verdict of one run with the cap of 160 (20, 40, 80, 160), drawing only the
+    rest; a converged run or a cap that is not larger is refused."""
+    from birl.inference import run_nuts_until_converged
+
+    problem = _held_out_mdp()
+    demos = Demonstrations(states=np.array([0, 1, 2, 2]), actions=np.array([1, 1, 0, 0]))
+    kw = dict(rng_key=jax.random.key(3), num_warmup=30, num_chains=2, alpha=2.0, num_samples=20,
+              ess_min=1e9, warn=False)  # fmt: skip
+    short = run_nuts_until_converged(problem, demos, max_samples=40, **kw)
+    seen = []
+    more = run_nuts_until_converged(problem, demos, max_samples=160, resume=short,
+                                    callback=lambda n, s: seen.append(n), **kw)  # fmt: skip
+    whole = run_nuts_until_converged(problem, demos, max_samples=160, **kw)
+    assert seen == [40, 80, 160]  # the resumed run's own checks
+    assert more.history == whole.history and more.num_samples == whole.num_samples == 160
+    for a, b in ((more.run.reward, whole.run.reward), (more.run.sample_stats["num_steps"],
+                 whole.run.sample_stats["num_steps"])):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(more.run.reward[:, :40], short.run.reward)
+    with pytest.raises(ValueError, match="stopped at 160 draws per chain, and max_samples is 160"):
+        run_nuts_until_converged(problem, demos, max_samples=160, resume=whole, **kw)
+    with pytest.raises(TypeError, match="resume must be a ConvergedNUTSRun"):
+        run_nuts_until_converged(problem, demos, max_samples=160, resume=whole.run, **kw)
+
+
 @pytest.mark.parametrize("name,kw", CASES, ids=[c[0] for c in CASES])
 def test_reference_start_gives_the_same_q_and_derivative(x64, rng, name, kw):
     """``reference=`` only moves where the loops start: the optimal policy's evaluation and

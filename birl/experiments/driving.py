@@ -239,6 +239,10 @@ class BIRLFit:
     """Mean MH acceptance probability over all iterations and chains."""
     solver_calls: int = 0
     """Re-solves over all chains."""
+    nuts_run: Any = None
+    """A NUTS fit that stopped unconverged keeps its chains
+    (:class:`~birl.inference.nuts_converge.ConvergedNUTSRun`, last states included), so that
+    ``fit_birl(..., resume=fit)`` under a larger cap extends them; ``None`` otherwise."""
 
     def actions(self, kind: str = "boltzmann") -> np.ndarray:
         """Action per state (S,) of one of :data:`BIRL_METHODS`."""
@@ -296,6 +300,7 @@ def fit_birl(
     *,
     config: DrivingBIRLConfig | None = None,
     label: str = "BIRL chains",
+    resume: BIRLFit | None = None,
 ) -> BIRLFit:
     """BIRL by PolicyWalk with the exact solver run until converged, or by NUTS
     (``config.sampler="nuts"``, extended until converged as judged on the centred reward,
@@ -311,6 +316,10 @@ def fit_birl(
     config : DrivingBIRLConfig, optional
     label : str
         The progress bar's label.
+    resume : BIRLFit, optional
+        A NUTS fit of the same inputs that stopped unconverged at a smaller cap
+        (``nuts_run`` set): its chains go on from where they stopped, and the result is
+        the one a single call with this ``config`` gives (its wall time included).
 
     Returns
     -------
@@ -340,8 +349,20 @@ def fit_birl(
         )
         model_problem = problem.replace(info={})
     if config.sampler == "nuts":
-        return _finish(problem, config, *_fit_nuts(model_problem, demos, rng_key, config,
-                                                   label, prior_kwargs.get("gp")))  # fmt: skip
+        from birl.experiments.driving_nuts import fit_nuts
+
+        before = None if resume is None else resume.nuts_run
+        if resume is not None and before is None:
+            raise ValueError("resume= needs a NUTS fit that stopped unconverged (nuts_run set)")
+        *parts, out = fit_nuts(model_problem, demos, rng_key, config, label,
+                               prior_kwargs.get("gp"), resume=before)  # fmt: skip
+        fit = _finish(problem, config, *parts)
+        return dataclasses.replace(
+            fit, wall_s=fit.wall_s + (0.0 if resume is None else resume.wall_s),
+            nuts_run=None if out.converged else out,
+        )  # fmt: skip
+    if resume is not None:
+        raise ValueError("resume= continues NUTS fits only (config.sampler='nuts')")
     bar = _Progress(config, label)
     t0 = time.perf_counter()
     try:
@@ -393,88 +414,6 @@ def fit_birl(
     accept = float(np.mean(out.run.acceptance_rate))
     return _finish(problem, config, draws, stats, wall, convergence, accept,
                    int(np.sum(out.run.num_solver_calls)))  # fmt: skip
-
-
-def _fit_nuts(problem: Problem, demos: Demonstrations, rng_key, config: DrivingBIRLConfig,
-              label: str, gp):  # fmt: skip
-    """NUTS for :func:`fit_birl` (``sampler="nuts"``): draws, stats, wall, convergence, …"""
-    from birl.inference.converge import NotConvergedWarning
-    from birl.inference.nuts_converge import run_nuts_until_converged
-
-    if config.progress:
-        print(f"{label}: NUTS, {config.num_chains} chains × ({config.nuts_warmup} warm-up + "
-              f"{config.nuts_samples}) iterations, tree depth <= {config.max_tree_depth} ...",
-              file=sys.stderr, flush=True)  # fmt: skip
-    t0 = time.perf_counter()
-    whitened, laplace_note = {}, ""
-    if config.nuts_mass == "laplace":
-        import jax
-
-        from birl.inference.laplace import laplace_approximation, laplace_start
-
-        lap = laplace_approximation(problem, demos, prior=config.prior, gp=gp,
-                                    alpha=config.alpha)  # fmt: skip
-        seed = int(jax.random.randint(rng_key, (), 0, 2**31 - 1))
-        whitened = dict(init_params=laplace_start(lap, config.num_chains, seed),
-                        inverse_mass_matrix=lap.covariance,
-                        reference_policy=lap.policy)  # fmt: skip
-        laplace_note = (
-            f"; fixed mass H^-1 of the Laplace approximation at the MAP ({lap.iterations} "
-            f"L-BFGS iterations, Hessian eigenvalues {lap.eigenvalues[0]:.3g} to "
-            f"{lap.eigenvalues[1]:.3g}, {lap.floored} floored at the prior's), starts from its "
-            f"draws x2, the potential's solves started from the MAP's policy ({lap.wall_s:.0f} s)"
-        )
-        if config.progress:
-            print(f"{label}: Laplace approximation{laplace_note[1:]}", file=sys.stderr,
-                  flush=True)  # fmt: skip
-
-    def report(done, s):
-        more = min(done, config.nuts_max_samples - done)
-        if config.progress and not s.converged and more > 0:
-            print(f"{label}: NUTS after {done} draws per chain: {s.message()} (centred "
-                  f"reward); {more} more ...", file=sys.stderr, flush=True)  # fmt: skip
-
-    out = run_nuts_until_converged(
-        problem, demos, rng_key=rng_key, num_warmup=config.nuts_warmup,
-        num_samples=config.nuts_samples, max_samples=config.nuts_max_samples,
-        rhat_max=config.rhat_max, ess_min=config.ess_min, centre=True, warn=False,
-        callback=report, prior=config.prior, r_max=config.r_max, alpha=config.alpha, gp=gp,
-        max_tree_depth=config.max_tree_depth, dense_mass=config.dense_mass,
-        target_accept_prob=config.target_accept_prob, num_chains=config.num_chains,
-        chain_method=config.nuts_chain_method, **whitened,
-    )  # fmt: skip
-    wall = time.perf_counter() - t0
-    s, raw, done = out.summary, out.raw_summary, out.num_samples
-    draws = np.asarray(out.run.reward, dtype=np.float64)
-    stats = {k: np.asarray(v) for k, v in out.run.sample_stats.items()}
-    divergences = int(np.sum(stats["diverging"]))
-    stopped = (
-        "convergence" if s.converged else f"the cap nuts_max_samples={config.nuts_max_samples}"
-    )
-    detail = (
-        f"NUTS: {config.num_chains} chains × {done} draws after {config.nuts_warmup} warm-up "
-        f"(stopped by {stopped}), tree depth <= {config.max_tree_depth}, "
-        f"{np.mean(stats['num_steps']):.0f} leapfrog steps a draw, {divergences} divergences; "
-        f"convergence judged on the centred reward R - mean_s R (raw worst R-hat "
-        f"{raw.rhat_max:.3f}, along the constant that the likelihood does not see)"
-        f"{laplace_note}"
-    )
-    convergence = s.record(num_samples=int(done), num_chains=int(config.num_chains),
-                           detail=detail, sampler="nuts", rhat_max_raw=float(raw.rhat_max),
-                           ess_bulk_min_raw=float(raw.ess_bulk_min),
-                           divergences=divergences)  # fmt: skip
-    if config.progress:
-        print(f"{label}: NUTS {s.message()} (centred reward), {wall:.0f} s", file=sys.stderr)
-    if not s.converged:
-        warnings.warn(
-            f"{label}: NUTS posterior {s.message()} (centred reward) after {done} draws per "
-            f"chain (nuts_max_samples={config.nuts_max_samples}); the BIRL figures are not a "
-            "converged posterior",
-            NotConvergedWarning,
-            stacklevel=3,
-        )
-    return (draws, stats, wall, convergence, float(np.mean(stats["accept_prob"])),
-            int(np.sum(stats["num_steps"])))  # fmt: skip
 
 
 def _finish(problem: Problem, config: DrivingBIRLConfig, draws, stats, wall, convergence,
@@ -540,6 +479,12 @@ def _fits_cap(fit: BIRLFit, config: DrivingBIRLConfig) -> bool:
     return n <= _cap(config) if c["converged"] else n == _cap(config)
 
 
+def _can_extend(fit: BIRLFit, config: DrivingBIRLConfig) -> bool:
+    """Whether an unconverged NUTS ``fit`` can be extended to ``config``'s larger cap."""
+    n = int(fit.convergence["num_samples"])
+    return config.sampler == "nuts" and fit.nuts_run is not None and n < _cap(config)
+
+
 def checkpointed_fit(
     folder,
     name: str,
@@ -557,9 +502,12 @@ def checkpointed_fit(
     ``key`` hashes everything the fit depends on: the problem's arrays, γ and action space,
     the demonstrations, ``rng_key`` and ``config`` (``progress`` and the caps on the chains'
     length aside), so a file of other inputs is never loaded; a saved fit that converged
-    within the cap is loaded, one that stopped unconverged only under the same cap (a larger
-    cap samples again). An unreadable file warns and is replaced. The files are this
-    package's own pickles (written atomically): never load a folder from an untrusted source.
+    within the cap is loaded, one that stopped unconverged only under the same cap; under a
+    larger cap a NUTS fit's saved chains are extended from where they stopped (``fit_birl(...,
+    resume=)``: the result is the uninterrupted fit's when the old cap is on the rounds'
+    doubling schedule, ``nuts_samples · 2^k``), a PolicyWalk fit samples again. An
+    unreadable file warns and is replaced. The files are this package's own pickles
+    (written atomically): never load a folder from an untrusted source.
     """
     import pickle
 
@@ -568,7 +516,8 @@ def checkpointed_fit(
     from birl.storage import atomic_write
 
     path = Path(folder) / f"{name}-{_fit_key(problem, demos, rng_key, config)}.pkl"
-    if resume and path.is_file():
+    load, resume = resume, None
+    if load and path.is_file():
         try:
             with open(path, "rb") as f:
                 fit = pickle.load(f)
@@ -576,14 +525,18 @@ def checkpointed_fit(
                 if config.progress:
                     print(f"{label}: loaded from {path}", file=sys.stderr, flush=True)
                 return fit
-            if isinstance(fit, BIRLFit) and config.progress:
-                print(f"{label}: {path} stopped at its cap of {fit.convergence['num_samples']} "
-                      f"draws per chain, unconverged; sampling again with a cap of "
-                      f"{_cap(config)}", file=sys.stderr, flush=True)  # fmt: skip
+            if isinstance(fit, BIRLFit):
+                n = int(fit.convergence["num_samples"])
+                resume = fit if _can_extend(fit, config) else None
+                if config.progress:
+                    how = "extending its chains" if resume else "sampling again"
+                    print(f"{label}: {path} stopped at its cap of {n} draws per chain, "
+                          f"unconverged; {how} with a cap of {_cap(config)}", file=sys.stderr,
+                          flush=True)  # fmt: skip
         except (OSError, EOFError, pickle.UnpicklingError, AttributeError) as err:
             print(f"warning: {path}: unreadable checkpoint ({err}); fitting again",
                   file=sys.stderr, flush=True)  # fmt: skip
-    fit = fit_birl(problem, demos, rng_key, config=config, label=label)
+    fit = fit_birl(problem, demos, rng_key, config=config, label=label, resume=resume)
 
     def write(tmp):
         with open(tmp, "wb") as f:

@@ -80,6 +80,7 @@ def run_nuts_until_converged(
     centre: bool = False,
     warn: bool = True,
     callback=None,
+    resume: ConvergedNUTSRun | None = None,
     **nuts_kwargs,
 ) -> ConvergedNUTSRun:
     """NUTS chains extended from where they stopped until they have mixed.
@@ -102,6 +103,11 @@ def run_nuts_until_converged(
     after every check. ``nuts_kwargs`` go to :func:`run_nuts` (``num_chains``, ``prior``,
     ``alpha``, ``max_tree_depth``, ``chain_method``, …).
 
+    ``resume``: the result of an earlier call with the same arguments and a smaller
+    ``max_samples`` that stopped at its cap. Its chains go on from their last states under the
+    same doubling rule, so the draws, checks and verdict are those of one call with the
+    larger cap (bit for bit; tested), without redrawing what the earlier call drew.
+
     Examples
     --------
     >>> import jax, numpy as np
@@ -120,9 +126,24 @@ def run_nuts_until_converged(
     num_warmup, num_samples, max_samples, _, _ = _round_sizes(
         num_warmup, num_samples, max_samples, nuts_kwargs.get("num_chains", 4), 1
     )
-    run = run_nuts(problem, demos, rng_key=rng_key, num_warmup=num_warmup,
-                   num_samples=num_samples, **nuts_kwargs)  # fmt: skip
-    parts, history = [run], []
+    if resume is None:
+        run = run_nuts(problem, demos, rng_key=rng_key, num_warmup=num_warmup,
+                       num_samples=num_samples, **nuts_kwargs)  # fmt: skip
+        parts, history = [run], []
+    elif not isinstance(resume, ConvergedNUTSRun):
+        raise TypeError(
+            f"resume must be a ConvergedNUTSRun from run_nuts_until_converged; got "
+            f"{type(resume).__name__}"
+        )
+    elif resume.converged or resume.num_samples >= max_samples:
+        raise ValueError(
+            f"resume extends a run that stopped at a smaller cap: it "
+            f"{'converged' if resume.converged else 'stopped'} at {resume.num_samples} draws "
+            f"per chain, and max_samples is {max_samples}"
+        )
+    else:  # the earlier call's last check is made again below, with the same draws
+        run, history = resume.run, list(resume.history[:-1])
+        parts = [run]
     while True:
         joined = _join(parts)
         summary = summarise_convergence(_checked_draws(joined, centre), rhat_max=rhat_max,

@@ -8,7 +8,10 @@ from birl.domains.carfollowing import load_segments, read_pairs_file, segment_ep
 from birl.domains.carfollowing_features import (
     CANDIDATES,
     FEATURE_NAMES,
+    HISTORY_FEATURE_NAMES,
+    feasible_candidates,
     feature_demonstrations,
+    feature_names,
     lookahead_features,
     lookahead_state,
 )
@@ -43,6 +46,72 @@ def test_lookahead_features_golden_values():
     assert named["s_H v_H/100"] == pytest.approx(3.25 * 11 / 100)
 
 
+def test_lookahead_behind_an_accelerating_leader_and_the_history_features():
+    # leader 8 m/s braking at 2 m/s² stops after 4 s: over H = 2 s it travels 16 − 4 = 12 m
+    s, dv, v = lookahead_state(20.0, 2.0, 10.0, 0.0, 2.0, a_lead=-2.0)
+    assert (float(s), float(dv), float(v)) == pytest.approx((20 + 12 - 20, 10 - 4, 10))
+    # over H = 5 s it stops at 4 s (16 m) and stays
+    s, dv, _ = lookahead_state(20.0, 2.0, 10.0, 0.0, 5.0, a_lead=-2.0)
+    assert (float(s), float(dv)) == pytest.approx((20 + 16 - 50, 10))
+    past = (np.array([1.5]), np.array([-2.0]))
+    f = lookahead_features(np.array([20.0]), np.array([2.0]), np.array([10.0]),
+                           np.array([-1.0]), 2.0, past)[0, 0]  # fmt: skip
+    assert feature_names(True) == FEATURE_NAMES + HISTORY_FEATURE_NAMES and f.shape == (23,)
+    base = lookahead_features(np.array([20.0]), np.array([2.0]), np.array([10.0]),
+                              np.array([-1.0]), 2.0)[0, 0]  # fmt: skip
+    np.testing.assert_array_equal(f[:20], base)
+    # a = −1 for 2 s: the follower travels 18 m, reaches 8 m/s; the leader 12 m and 4 m/s
+    named = dict(zip(feature_names(True), f, strict=True))
+    assert named["-(a-a_prev)^2"] == pytest.approx(-(2.5**2))
+    assert named["-dv'_H^2"] == pytest.approx(-16.0)
+    assert named["-max(dv'_H,0)/s'_H"] == pytest.approx(-4.0 / 14.0)
+
+
+def test_feasible_candidates_exclude_running_into_the_leader():
+    # s = 2 m, closing at 4 m/s (v = 10): s_H = 2 − 4 − a/2 over 1 s: only a <= −4 keeps it
+    # >= 0, beyond the hardest braking, so the hardest braking is the one feasible choice
+    ok = feasible_candidates(np.array([2.0, 30.0]), np.array([4.0, 0.0]), np.array([10.0, 10.0]),
+                             CANDIDATES, 1.0)  # fmt: skip
+    assert ok[0].tolist() == [True] + [False] * (len(CANDIDATES) - 1)
+    assert ok[1].all()
+    # a follower driven from there brakes as hard as it can, whatever the weights
+    st = dict(y_lead=np.array([[17.0, 37.0]]).T, len_lead=np.array([[5.0, 5.0]]).T,
+              v_lead=np.array([[6.0, 10.0]]).T)  # fmt: skip
+    w = np.stack([W_TRUE, -W_TRUE])
+    act = cff._controller(w, 1.0, st)(0, np.array([10.0, 2.0]), np.array([10.0, 10.0]))
+    assert act[0] == pytest.approx(CANDIDATES[0])
+    free = cff._controller(w, 1.0, st, feasible=False)(0, np.array([10.0, 2.0]),
+                                                       np.array([10.0, 10.0]))  # fmt: skip
+    assert free[0] > CANDIDATES[0] + 0.1 and act[1] == pytest.approx(free[1])
+
+
+def test_history_controller_reads_its_own_past_and_the_leaders_only():
+    """``a_prev`` is the follower's mean acceleration since its previous decision (0 at the
+    first), ``a_lead`` the replayed leader's over the last 0.5 s; frames after ``k`` never
+    matter."""
+    n = 30
+    v_lead = 10.0 - 0.1 * np.arange(n)  # −1 m/s²
+    st = dict(y_lead=np.full((1, n), 50.0), len_lead=np.full((1, n), 5.0), v_lead=v_lead[None])
+    w = W_HIST[None]
+    ctl = cff._controller(w, 1.0, st, history=True)
+    gap = np.array([45.0])
+
+    def by_hand(v, a_prev, a_lead):
+        f = lookahead_features(gap, v - np.array([v_lead[10]]), v, CANDIDATES, 1.0,
+                               (np.array([a_prev]), np.array([a_lead])))[0]  # fmt: skip
+        u = f @ W_HIST
+        p = np.exp(u - u.max())
+        return (p / p.sum()) @ CANDIDATES
+
+    ctl(0, np.array([0.0]), np.array([9.0]))
+    later = ctl(10, np.array([0.0]), np.array([10.0]))  # +1 m/s over 10 frames: a_prev = 1
+    assert later[0] == pytest.approx(by_hand(np.array([10.0]), 1.0, -1.0))
+    st["v_lead"][0, 11:] = np.nan  # the future is not read
+    again = cff._controller(w, 1.0, st, history=True)
+    again(0, np.array([0.0]), np.array([9.0]))
+    assert again(10, np.array([0.0]), np.array([10.0]))[0] == later[0]
+
+
 def test_feature_demonstrations_take_the_held_mean_acceleration():
     v = 10.0 + 0.1 * np.arange(25)  # +1 m/s² throughout
     seg = pd.DataFrame(dict(segment_id="a", gap=np.linspace(20, 10, 25), dv=0.5, v_vel=v))
@@ -52,6 +121,12 @@ def test_feature_demonstrations_take_the_held_mean_acceleration():
     assert np.all(CANDIDATES[a] == CANDIDATES[np.abs(CANDIDATES - 1.0).argmin()])
     with pytest.raises(ValueError, match="need the columns"):
         feature_demonstrations(seg.drop(columns=["gap"]), 10)
+    with pytest.raises(ValueError, match="preceding_vel"):
+        feature_demonstrations(seg, 10, history=True)
+    seg["preceding_vel"] = 12.0 - 0.2 * np.arange(25)  # −2 m/s²
+    x, _ = feature_demonstrations(seg, 10, history=True)
+    assert x.shape == (2, 5)
+    np.testing.assert_allclose(x[:, 3:], [[0.0, 0.0], [1.0, -2.0]])  # nothing before frame 0
 
 
 def _simulated(n, w_true, seed=0, horizon=1.0):
@@ -66,6 +141,7 @@ def _simulated(n, w_true, seed=0, horizon=1.0):
 
 
 W_TRUE = np.random.default_rng(5).normal(0, 0.7, len(FEATURE_NAMES))
+W_HIST = np.random.default_rng(6).normal(0, 0.3, len(FEATURE_NAMES) + len(HISTORY_FEATURE_NAMES))
 
 
 def test_laplace_hessian_is_the_derivative_of_the_gradient():
@@ -148,7 +224,8 @@ def test_fit_on_real_pairs_chooses_by_inner_cv_saves_and_drives(tmp_path):
                                    num_warmup=200, num_samples=200)  # fmt: skip
     f = cff.fit_feature_follower(seg, seed=1, config=config)
     table = f.selection
-    assert len(table) == 2 and table["chosen"].sum() == 1
+    assert len(table) == 4 and table["chosen"].sum() == 1  # holds × histories
+    assert f.feasible and f.convergence["infeasible_demonstrations"] >= 0
     best = table.loc[table["mean_rmse_gap_m"].idxmin()]
     assert bool(best["chosen"]) and f.hold == best["hold"]
     assert table["segments"].eq(seg["segment_id"].nunique()).all()  # every segment held out once
@@ -163,3 +240,8 @@ def test_fit_on_real_pairs_chooses_by_inner_cv_saves_and_drives(tmp_path):
     bad = dict(f.meta(), feature_names=["x"])
     with pytest.raises(ValueError, match="refit it"):
         cff.FeatureFollower.from_saved(bad, f.arrays())
+    # a fit saved before the history features and the feasible rule drives as it was fitted
+    if not f.history:
+        old = {k: v for k, v in f.meta().items() if k not in ("history", "feasible")}
+        legacy = cff.FeatureFollower.from_saved(old, f.arrays())
+        assert not legacy.history and not legacy.feasible

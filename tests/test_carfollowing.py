@@ -279,6 +279,17 @@ def few_pairs(n: int = 6, seconds: float = 20.0) -> pd.DataFrame:
     return out.reset_index(drop=True)
 
 
+def _small_problem(n: int, seconds: float):
+    """The binned car-following problem and demonstrations of :func:`few_pairs` ``(n,
+    seconds)``, binned on those pairs (5 s segments at least)."""
+    import dataclasses
+
+    seg = load_segments(few_pairs(n, seconds=seconds), min_segment_s=5.0)
+    config = dataclasses.replace(CarFollowingConfig(min_segment_s=5.0), binning=fit_binning(seg))
+    problem, _ = build_carfollowing_model(seg, config=config, rng=np.random.default_rng(0))
+    return problem, segment_demonstrations(seg, config)
+
+
 def test_check_pairs_accepts_the_shipped_file():
     pairs = read_pairs_file()
     assert pairs["pair_id"].nunique() == 100
@@ -538,19 +549,10 @@ def test_fit_birl_by_nuts_is_judged_on_the_centred_reward():
 
     import jax
 
-    from birl.domains.carfollowing import (
-        build_carfollowing_model,
-        fit_binning,
-        load_segments,
-        segment_demonstrations,
-    )
     from birl.experiments.driving import DrivingBIRLConfig, fit_birl
     from birl.inference.convergence import summarise_convergence
 
-    seg = load_segments(few_pairs(4, seconds=15.0), min_segment_s=5.0)
-    config = dataclasses.replace(CarFollowingConfig(min_segment_s=5.0), binning=fit_binning(seg))
-    problem, _ = build_carfollowing_model(seg, config=config, rng=np.random.default_rng(0))
-    demos = segment_demonstrations(seg, config)
+    problem, demos = _small_problem(4, 15.0)
     cfg = DrivingBIRLConfig(sampler="nuts", prior="gp", nuts_warmup=30, nuts_samples=20,
                             nuts_max_samples=40, max_tree_depth=4, predictive_draws=5,
                             progress=False)  # fmt: skip
@@ -596,23 +598,14 @@ def test_fit_birl_by_nuts_is_judged_on_the_centred_reward():
 @pytest.mark.slow
 def test_checkpointed_nuts_fit_extends_its_chains_under_a_larger_cap(tmp_path, capsys):
     """A fold saved at its cap is extended, not resampled, when the cap grows: the result is
-    the uninterrupted fit's; a smaller cap's file stays what it was."""
+    the uninterrupted fit's, and it replaces the saved file (the key leaves out the cap)."""
     import dataclasses
 
     import jax
 
-    from birl.domains.carfollowing import (
-        build_carfollowing_model,
-        fit_binning,
-        load_segments,
-        segment_demonstrations,
-    )
     from birl.experiments.driving import DrivingBIRLConfig, checkpointed_fit, fit_birl
 
-    seg = load_segments(few_pairs(3, seconds=12.0), min_segment_s=5.0)
-    config = dataclasses.replace(CarFollowingConfig(min_segment_s=5.0), binning=fit_binning(seg))
-    problem, _ = build_carfollowing_model(seg, config=config, rng=np.random.default_rng(0))
-    demos = segment_demonstrations(seg, config)
+    problem, demos = _small_problem(3, 12.0)
     cfg = DrivingBIRLConfig(sampler="nuts", prior="gp", nuts_warmup=20, nuts_samples=10,
                             nuts_max_samples=10, max_tree_depth=3, predictive_draws=0,
                             ess_min=1e9)  # fmt: skip

@@ -157,7 +157,7 @@ def lookahead_features(gap, dv, v, candidates, horizon: float, history=None):
     ...                        np.array([0.0, 1.0]), 1.0, history=past)
     >>> g.shape
     (1, 2, 23)
-    >>> [round(float(x), 4) for x in g[0, 0, 20:]]  # −(a − a_prev)², −Δv'_H², −max(Δv'_H, 0)·inv
+    >>> [round(float(x), 4) for x in g[0, 0, 20:]]  # −(a − a_prev)², −Δv'_H², −max(Δv'_H, 0)/s'_H
     [-1.0, -1.0, -0.1053]
     """
     check_positive("horizon", horizon)

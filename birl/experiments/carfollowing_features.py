@@ -226,13 +226,20 @@ def _standardised(x, horizon, history: bool = False):
     return (f - loc) / scale, loc, scale
 
 
-def _feasible_demonstrations(x, actions, horizon):
-    """``(keep (N,) bool, mask (N', K))``: the demonstrations whose action is feasible and
-    the feasible candidates of those (``x``: the five columns of
-    ``feature_demonstrations(..., history=True)``)."""
+def _feasible_demonstrations(segments, hold: int, horizon: float):
+    """The demonstrations whose action is feasible: ``(states (N, 5), actions (N,), mask
+    (N, K) of their feasible candidates, number left out)``; the states are
+    ``feature_demonstrations(..., history=True)``'s (``a_lead`` is needed for the mask
+    whether or not the reward has the history features)."""
+    x, a = feature_demonstrations(segments, hold, history=True)
     ok = feasible_candidates(x[:, 0], x[:, 1], x[:, 2], CANDIDATES, horizon, x[:, 4])
-    keep = ok[np.arange(len(actions)), actions]
-    return keep, ok[keep]
+    keep = ok[np.arange(len(a)), a]
+    return x[keep], a[keep], ok[keep], int((~keep).sum())
+
+
+def _offset(mask):
+    """Logit offsets of ``mask`` (N, K): 0 where feasible, −∞ elsewhere (0 without a mask)."""
+    return 0.0 if mask is None else np.where(mask, 0.0, -np.inf)
 
 
 def map_weights(z, actions, prior_sd: float, mask=None) -> np.ndarray:
@@ -243,7 +250,7 @@ def map_weights(z, actions, prior_sd: float, mask=None) -> np.ndarray:
 
     n = len(actions)
     rows = np.arange(n)
-    off = 0.0 if mask is None else np.where(mask, 0.0, -np.inf)
+    off = _offset(mask)
 
     def neg_log_post(w):
         u = z @ w + off
@@ -262,7 +269,7 @@ def laplace(z, actions, prior_sd: float, mask=None):
     """The MAP ``ŵ`` and a Cholesky factor ``L`` of the inverse Hessian of the negative log
     posterior there (``H = Σ_n Cov_{p_n}(z_n) + I/σ_w²``, exact for this likelihood)."""
     w = map_weights(z, actions, prior_sd, mask)
-    u = z @ w + (0.0 if mask is None else np.where(mask, 0.0, -np.inf))
+    u = z @ w + _offset(mask)
     p = np.exp(u - u.max(axis=1, keepdims=True))
     p /= p.sum(axis=1, keepdims=True)
     mean = np.einsum("nk,nkf->nf", p, z)
@@ -357,10 +364,9 @@ def _inner_cv(segments: pd.DataFrame, config: FeatureBIRLConfig, seed: int) -> p
     for hold, horizon, sd, past in grid:
         scores = []
         for train, episodes in splits:
-            x, a = feature_demonstrations(train, hold, history=True)  # a_lead: for the mask
-            keep, mask = _feasible_demonstrations(x, a, horizon)
-            z, _, scale = _standardised(x[keep], horizon, past)
-            w = map_weights(z, a[keep], sd, mask)[None] / scale
+            x, a, mask, _ = _feasible_demonstrations(train, hold, horizon)
+            z, _, scale = _standardised(x, horizon, past)
+            w = map_weights(z, a, sd, mask)[None] / scale
             make = {"f": lambda st, w=w, h=horizon, p=past: _controller(w, h, st, history=p)}
             m, _ = evaluate_followers(episodes, make, hold=hold)
             scores.append(m["rmse_gap_m"].to_numpy())
@@ -395,12 +401,10 @@ def fit_feature_follower(segments: pd.DataFrame, *, seed: int = 0,
     best = table.loc[table["chosen"]].iloc[0]
     hold, horizon, sd = int(best["hold"]), float(best["horizon"]), float(best["prior_sd"])
     past = bool(best["history"])
-    x, a = feature_demonstrations(segments, hold, history=True)  # a_lead: for the mask
-    keep, mask = _feasible_demonstrations(x, a, horizon)
-    x, a = x[keep], a[keep]
+    x, a, mask, dropped = _feasible_demonstrations(segments, hold, horizon)
     z, loc, scale = _standardised(x, horizon, past)
     draws, conv = _sample(z, a, sd, seed, config, mask)
-    conv = dict(conv, infeasible_demonstrations=int((~keep).sum()))
+    conv = dict(conv, infeasible_demonstrations=dropped)
     return FeatureFollower(hold=hold, horizon=horizon, prior_sd=sd, loc=loc, scale=scale,
                            draws=draws, convergence=conv, selection=table,
                            demonstrations=len(a), predictive_draws=config.predictive_draws,

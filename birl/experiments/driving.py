@@ -516,8 +516,8 @@ def checkpointed_fit(
     from birl.storage import atomic_write
 
     path = Path(folder) / f"{name}-{_fit_key(problem, demos, rng_key, config)}.pkl"
-    load, resume = resume, None
-    if load and path.is_file():
+    extend = None  # a saved fit whose chains go on under this larger cap
+    if resume and path.is_file():
         try:
             with open(path, "rb") as f:
                 fit = pickle.load(f)
@@ -527,16 +527,16 @@ def checkpointed_fit(
                 return fit
             if isinstance(fit, BIRLFit):
                 n = int(fit.convergence["num_samples"])
-                resume = fit if _can_extend(fit, config) else None
+                extend = fit if _can_extend(fit, config) else None
                 if config.progress:
-                    how = "extending its chains" if resume else "sampling again"
+                    how = "extending its chains" if extend else "sampling again"
                     print(f"{label}: {path} stopped at its cap of {n} draws per chain, "
                           f"unconverged; {how} with a cap of {_cap(config)}", file=sys.stderr,
                           flush=True)  # fmt: skip
         except (OSError, EOFError, pickle.UnpicklingError, AttributeError) as err:
             print(f"warning: {path}: unreadable checkpoint ({err}); fitting again",
                   file=sys.stderr, flush=True)  # fmt: skip
-    fit = fit_birl(problem, demos, rng_key, config=config, label=label, resume=resume)
+    fit = fit_birl(problem, demos, rng_key, config=config, label=label, resume=extend)
 
     def write(tmp):
         with open(tmp, "wb") as f:

@@ -255,6 +255,65 @@ def test_policy_inverse_by_rows_matches_lapack(sparse):
     np.testing.assert_allclose(by_rows, np.asarray(policy_inverse(problem, policy)), atol=1e-4)
 
 
+@pytest.mark.parametrize("block", [1, 3, 4, 32], ids=["b1", "b3-overlap", "b4", "b-over-S"])
+@pytest.mark.parametrize("sparse", [False, True], ids=["dense", "neighbourhoods"])
+def test_policy_inverse_by_blocks_matches_lapack(sparse, block):
+    """The blocked Woodbury inverse equals ``inv(I − γT_π)`` for blocks that divide S, that
+    do not (the last block overlaps the one before), of one row and larger than S."""
+    from birl.domains import objectworld
+    from birl.models.mdp import policy_inverse_by_blocks
+
+    if sparse:
+        problem = objectworld.levine(n=5, determinism=0.7, seed=0).problem  # S = 25
+    else:
+        rng = np.random.default_rng(4)
+        problem = Problem.from_tabular(rng.dirichlet(np.ones(8), size=(8, 3)), gamma=0.95)
+    n = problem.num_states
+    policy = jnp.asarray(np.random.default_rng(1).integers(problem.num_actions, size=n))
+    t_pi = np.asarray(problem.transition, np.float64)[np.arange(n), np.asarray(policy)]
+    exact = np.linalg.inv(np.eye(n) - problem.gamma * t_pi)
+    fn = jax.jit(lambda pol: policy_inverse_by_blocks(problem, pol, block))
+    got = np.asarray(fn(policy))
+    np.testing.assert_allclose(got, exact, rtol=0, atol=2e-5 * np.abs(exact).max())
+
+
+def test_gauss_jordan_golden():
+    """``c⁻¹ y`` for a 2 × 2 system solved by hand: c = [[2, 1], [1, 3]], det 5."""
+    from birl.models.mdp import _gauss_jordan
+
+    c = jnp.array([[2.0, 1.0], [1.0, 3.0]])
+    y = jnp.array([[1.0, 0.0, 5.0], [0.0, 1.0, 5.0]])
+    # c⁻¹ = [[3, −1], [−1, 2]] / 5; c⁻¹ (5, 5) = (2, 1)
+    want = np.array([[0.6, -0.2, 2.0], [-0.2, 0.4, 1.0]])
+    np.testing.assert_allclose(np.asarray(_gauss_jordan(c, y)), want, atol=1e-6)
+
+
+def test_log_likelihood_gathers_before_or_after_normalising_alike():
+    """Fewer pairs than states (rows gathered, then normalised) and more pairs than states
+    (all rows normalised, then gathered) give the same log-likelihood, for discrete and
+    continuous problems."""
+    from birl.domains import objectworld
+
+    w = objectworld.levine(n=4, determinism=0.7, seed=0)  # S = 16
+    q = jax.random.normal(jax.random.key(0), (16, w.problem.num_actions))
+    few = Demonstrations(states=np.array([3, 3, 7]), actions=np.array([0, 2, 4]))
+    many = Demonstrations(states=np.tile(few.states, 8), actions=np.tile(few.actions, 8))
+    lf, lm = log_likelihood(w.problem, few, q, 2.0), log_likelihood(w.problem, many, q, 2.0)
+    ref = jax.nn.log_softmax(2.0 * q, axis=-1)[few.states, few.actions].sum()
+    np.testing.assert_allclose(float(lf), float(ref), rtol=1e-6)
+    np.testing.assert_allclose(float(lm), 8 * float(ref), rtol=1e-6)
+    # continuous: one pair on two states, then the same pair four times
+    space = ActionSpace.angle()
+    pc = Problem.continuous(
+        np.full((2, 2, 2), 0.5), action_space=space, means=[0.0, math.pi], sigma=0.5, gamma=0.9
+    )
+    qc = jnp.array([[1.0, 0.0], [0.0, 0.5]])
+    one = Demonstrations(states=np.array([1]), actions=np.array([3.0]))
+    four = Demonstrations(states=np.array([1, 1, 1, 1]), actions=np.full(4, 3.0))
+    l1, l4 = log_likelihood(pc, one, qc, 1.5), log_likelihood(pc, four, qc, 1.5)
+    np.testing.assert_allclose(float(l4), 4 * float(l1), rtol=1e-6)
+
+
 # ----------------------------------------------------------------- policy iteration always ends
 def _tie_problem(seed=3, num_states=4, num_actions=2):
     t = np.random.default_rng(seed).dirichlet(np.ones(num_states), size=(num_states, num_actions))

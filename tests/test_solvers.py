@@ -100,3 +100,30 @@ def test_the_trpo_names_load_lazily(name):
     assert getattr(birl.inference.solvers, name) is getattr(birl.inference, name)
     with pytest.raises(AttributeError, match="has no attribute 'NoSolver'"):
         birl.inference.solvers.NoSolver  # noqa: B018
+
+
+def test_exact_proposal_never_reads_the_stale_work_space():
+    """The low-rank work space a state carries between steps holds the factors of earlier
+    proposals; a proposal that re-solves reads only the factors it wrote itself, so its
+    policy, values and committed state are those of a proposal from a zeroed work space."""
+    from birl.domains import objectworld
+
+    problem = objectworld.levine(n=6, determinism=0.7, seed=0).problem
+    solver = ExactSolver()
+    reward = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, problem.num_states), jnp.float32)
+    state = solver.init(problem, reward)
+    dirty = state._replace(
+        scratch_u=jnp.full_like(state.scratch_u, 1e3),
+        scratch_w=jnp.full_like(state.scratch_w, -7.0),
+    )
+    j = int(jnp.argmax(reward))  # a big move of the best state's reward: a stale policy
+    new = reward.at[j].set(-5.0)
+    run = jax.jit(lambda st: solver.propose(problem, st, new, j, new[j] - reward[j]))
+    (p0, q0, i0), (p1, q1, _) = run(state), run(dirty)
+    assert int(i0.num_switches) > 0
+    np.testing.assert_array_equal(np.asarray(p0.policy), np.asarray(p1.policy))
+    np.testing.assert_array_equal(np.asarray(q0), np.asarray(q1))
+    commit = jax.jit(lambda st, p: solver.commit(problem, st, p, new, jnp.array(True)))
+    c0, c1 = commit(state, p0), commit(dirty, p1)
+    np.testing.assert_array_equal(np.asarray(c0.inverse), np.asarray(c1.inverse))
+    np.testing.assert_array_equal(np.asarray(c0.value), np.asarray(c1.value))

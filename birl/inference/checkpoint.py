@@ -44,7 +44,7 @@ from birl.storage import atomic_write_npz, read_npz
 
 __all__ = ["CHECKPOINT_FORMAT", "PolicyWalkRun", "clear_compiled_cache", "run_policywalk"]
 
-CHECKPOINT_FORMAT = "birl.policywalk-checkpoint/3"
+CHECKPOINT_FORMAT = "birl.policywalk-checkpoint/4"
 """Format tag stored in every checkpoint file."""
 
 

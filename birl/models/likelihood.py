@@ -89,9 +89,14 @@ def log_likelihood(problem: Problem, demos: Demonstrations, q_values, alpha: flo
     -0.28768...
     """
     states, actions = demos.pairs()
-    # normalised once per state (S, K), then gathered per pair: the values of normalising
-    # each gathered row (up to the order of the sums), without N·K exponentials and logs
-    logp = jax.nn.log_softmax(alpha * jnp.asarray(q_values), axis=-1)[jnp.asarray(states)]
+    q_values, states = jnp.asarray(q_values), jnp.asarray(states)
+    # Rows are normalised independently, so gathering the pairs' rows before or after
+    # normalising gives the same numbers: normalise whichever is smaller, the N gathered rows
+    # or the S rows of Q (N·K against S·K exponentials; static shapes, so a static choice).
+    if states.shape[0] < q_values.shape[0]:
+        logp = jax.nn.log_softmax(alpha * q_values[states], axis=-1)
+    else:
+        logp = jax.nn.log_softmax(alpha * q_values, axis=-1)[states]
     if problem.is_continuous:
         return jnp.sum(logsumexp(logp + demos.log_emission(problem), axis=-1))
     # jnp, not np: inside a compiled chain (``run_policywalk``) the actions are traced

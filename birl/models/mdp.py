@@ -89,6 +89,60 @@ def policy_inverse_by_rows(problem: Problem, policy):
     return lax.fori_loop(0, n, body, jnp.eye(n, dtype=problem.transition.dtype))
 
 
+def policy_inverse_by_blocks(problem: Problem, policy, block: int = 32):
+    """``(I − γ T_π)⁻¹`` built ``block`` rows at a time (Woodbury), in plain JAX (no LAPACK).
+
+    The blocked form of :func:`policy_inverse_by_rows`: starting from ``M = I``, the rows
+    ``J`` of ``A = I − γ T_π`` are put in place together by
+
+        M ← M − (M E_J) (I + D_Jᵀ M E_J)⁻¹ (D_Jᵀ M),    D_Jᵀ = −γ T_π[J],
+
+    one (S × b)·(b × S) matrix product per block instead of ``b`` outer products (4× faster
+    at S = 625, b = 32). The small system is solved by :func:`_gauss_jordan` (no LAPACK call
+    anywhere: the result keeps the row-major layout of a loop-carried inverse, see
+    :func:`policy_inverse_by_rows`). The last block ends at row ``S``; rows it shares with
+    the block before contribute nothing (their ``d`` is masked to 0).
+    """
+    n, g = problem.num_states, problem.gamma
+    b = max(1, min(int(block), n))
+    policy = jnp.asarray(policy, jnp.int32)
+    dtype = problem.transition.dtype
+    num_blocks = -(-n // b)
+    offsets = jnp.arange(b)
+
+    def body(i, m):
+        start = i * b
+        j0 = jnp.minimum(start, n - b)
+        rows = j0 + offsets
+        fresh = rows >= start  # rows of the previous block are already in place
+        d_m = jax.vmap(lambda s: problem.row_difference_dot(s, policy[s], None, m))(rows)
+        d_m = jnp.where(fresh[:, None], -g * d_m, 0.0)
+        m_e = lax.dynamic_slice(m, (0, j0), (n, b))
+        c = jnp.eye(b, dtype=dtype) + lax.dynamic_slice(d_m, (0, j0), (b, b))
+        return m - m_e @ _gauss_jordan(c, d_m)
+
+    return lax.fori_loop(0, num_blocks, body, jnp.eye(n, dtype=dtype))
+
+
+def _gauss_jordan(c, y):
+    """``c⁻¹ y`` by Gauss–Jordan elimination without pivoting, in plain JAX.
+
+    For :func:`policy_inverse_by_blocks`: the leading minors of ``c = I + D_Jᵀ M E_J`` are
+    ratios of determinants of strictly row diagonally dominant matrices (the rows of the
+    block put in place one at a time), so no pivot is 0, and the elimination is the one of
+    :func:`policy_inverse_by_rows` restricted to the block.
+    """
+    b = c.shape[0]
+    aug = jnp.concatenate([c, y], axis=1)
+
+    def body(t, a):
+        row = a[t] / a[t, t]
+        a = a - jnp.outer(a[:, t], row)
+        return a.at[t].set(row)
+
+    return lax.fori_loop(0, b, body, aug)[:, b:]
+
+
 def policy_evaluation(problem: Problem, policy, reward):
     """``V^π = (I − γ T_π)⁻¹ R`` by a linear solve, shape (S,)."""
     n = problem.num_states

@@ -35,7 +35,7 @@ from birl.inference.solvers.protocol import SolveInfo
 from birl.models.mdp import (
     improvement_tolerance,
     policy_inverse,
-    policy_inverse_by_rows,
+    policy_inverse_by_blocks,
     policy_iteration,
 )
 from birl.models.problem import Problem
@@ -56,6 +56,12 @@ class ExactPolicyState(NamedTuple):
     """(S, K) — ``γ Σ_s' T[s, k, s'] V^π(s')``; ``Q = R[:, None] + future``."""
     since_refresh: jax.Array
     """() int32 — incremental updates since ``inverse`` was last computed from scratch."""
+    scratch_u: jax.Array
+    """(S, r) — work space of a proposal's low-rank correction (:class:`ExactProposal`
+    ``u``): carried between steps so that no step fills it with zeros. Its contents past the
+    proposal's rank are stale and never read."""
+    scratch_w: jax.Array
+    """(r, S) — the same for ``w``."""
 
 
 class ExactProposal(NamedTuple):
@@ -71,13 +77,14 @@ class ExactProposal(NamedTuple):
     value: jax.Array
     future: jax.Array
     u: jax.Array
-    """(S, r) — left factors of the pending correction."""
+    """(S, r) — left factors of the pending correction (columns ``≥ rank`` are stale: every
+    product with ``u`` or ``w`` masks them out)."""
     w: jax.Array
     """(r, S) — right factors of the pending correction, one per row (stored transposed so
     that ``x @ w`` reads contiguous rows: at 625 states this product is 7× faster than
     ``x @ wᵀ`` on an (S, r) array)."""
     rank: jax.Array
-    """() int32 — switches in the correction (columns of u, w in use)."""
+    """() int32 — switches in the correction (columns of u, rows of w in use)."""
     refactor: jax.Array
     """() bool — the switches overflowed ``r``: recompute the inverse on commit."""
     inverse: jax.Array
@@ -135,15 +142,13 @@ class ExactSolver:
         Returns ``(ExactProposal, Q*(·, ·; reward), SolveInfo)``; the state is unchanged
         until :meth:`commit`. ``delta = 0`` is a valid no-op proposal.
         """
-        dtype = state.value.dtype
-        n, r = problem.num_states, self._cap(problem)
         dv = delta * state.inverse[:, j]
         prop = ExactProposal(
             policy=state.policy,
             value=state.value + dv,
             future=state.future + problem.gamma * problem.expect(dv),
-            u=jnp.zeros((n, r), dtype),
-            w=jnp.zeros((r, n), dtype),
+            u=state.scratch_u,
+            w=state.scratch_w,
             rank=jnp.zeros((), jnp.int32),
             refactor=jnp.array(False),
             inverse=state.inverse,
@@ -174,12 +179,14 @@ class ExactSolver:
             inverse,
             pick(prop.future, state.future),
             pick(count, state.since_refresh),
+            prop.u,
+            prop.w,
         )
         fresh = accept & (prop.refactor | (count >= self.refresh_every))
         # A while loop of zero or one iteration: the refresh from scratch, in place.
         st, _ = lax.while_loop(
             lambda c: c[1],
-            lambda c: (self._fresh(problem, c[0].policy, reward), jnp.array(False)),
+            lambda c: (self._fresh(problem, c[0].policy, reward, scratch=c[0]), jnp.array(False)),
             (st, fresh),
         )
         return st
@@ -216,19 +223,27 @@ class ExactSolver:
         s = jnp.argmax(rows)
         return rows[s], s, jnp.argmax(adv[s]).astype(jnp.int32)
 
-    def _fresh(self, problem, policy, reward, m=None) -> ExactPolicyState:
+    def _fresh(self, problem, policy, reward, m=None, scratch=None) -> ExactPolicyState:
         """The state of ``policy`` from scratch. Inside the compiled step the inverse is built
-        by :func:`~birl.models.mdp.policy_inverse_by_rows` (row-major, no LAPACK), so that
-        the loop-carried inverse keeps one layout and is never copied to convert it."""
+        by :func:`~birl.models.mdp.policy_inverse_by_blocks` (row-major, no LAPACK), so that
+        the loop-carried inverse keeps one layout and is never copied to convert it; the work
+        space is taken from ``scratch`` (a state) when given, else zeros."""
         if m is None:
-            m = policy_inverse_by_rows(problem, policy)
+            m = policy_inverse_by_blocks(problem, policy)
         v = m @ reward
+        if scratch is None:
+            n, r = problem.num_states, self._cap(problem)
+            su, sw = jnp.zeros((n, r), v.dtype), jnp.zeros((r, n), v.dtype)
+        else:
+            su, sw = scratch.scratch_u, scratch.scratch_w
         return ExactPolicyState(
             policy.astype(jnp.int32),
             v,
             m,
             problem.gamma * problem.expect(v),
             jnp.zeros((), jnp.int32),
+            su,
+            sw,
         )
 
     def _improve(self, problem: Problem, prop: ExactProposal, reward, best):
@@ -247,20 +262,27 @@ class ExactSolver:
             p = switch(p, s, k)
             return p, self._best_switch(p)
 
+        live = jnp.arange(cap)
+
         def switch(p, s, k):
             old, m0 = p.policy[s], p.inverse
-            m_s = m0[:, s] + p.u @ p.w[:, s]
+            # The correction's first ``rank`` factors only: the rest of the work space is
+            # stale (finite, since only finite factors are written), masked to exact zeros.
+            used = live < p.rank
+            m_s = m0[:, s] + p.u @ jnp.where(used, p.w[:, s], 0.0)
             d_m = problem.row_difference_dot(s, k, old, m0)
-            d_m = d_m + problem.row_difference_dot(s, k, old, p.u) @ p.w
+            d_m = d_m + jnp.where(used, problem.row_difference_dot(s, k, old, p.u), 0.0) @ p.w
             d_v = problem.row_difference_dot(s, k, old, p.value)
             denom = 1.0 - gamma * d_m[s]
             value = p.value + (gamma * d_v / denom) * m_s
+            u_new, w_new = (gamma / denom) * m_s, d_m
+            ok = jnp.all(jnp.isfinite(u_new)) & jnp.all(jnp.isfinite(w_new))
             return p._replace(
                 policy=p.policy.at[s].set(k),
                 value=value,
                 future=gamma * problem.expect(value),
-                u=p.u.at[:, p.rank].set((gamma / denom) * m_s),
-                w=p.w.at[p.rank].set(d_m),
+                u=p.u.at[:, p.rank].set(jnp.where(ok, u_new, 0.0)),
+                w=p.w.at[p.rank].set(jnp.where(ok, w_new, 0.0)),
                 rank=p.rank + 1,
             )
 

@@ -85,3 +85,29 @@ def test_the_runners_local_cluster_workers_take_one_core_each():
         got = sorted(tuple(f.result()) for f in futs)
     assert got == [(cpus[0],), (cpus[1],)]
     assert sorted(os.sched_getaffinity(0)) == cpus  # this process is not touched
+
+
+_BLAS_CHILD = """
+import os, sys
+os.environ.pop("OPENBLAS_NUM_THREADS", None)
+import numpy, scipy.linalg  # BLAS libraries loaded before the pinning
+from threadpoolctl import threadpool_info
+from birl.experiments.affinity import pin_to_core
+cpu = pin_to_core(0)
+blas = sorted({d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"})
+print(cpu, blas, os.environ["OPENBLAS_NUM_THREADS"])
+"""
+
+
+@needs_affinity
+def test_pin_to_core_leaves_one_blas_thread():
+    """Pinned to one CPU, the BLAS libraries already loaded get one thread (more, spinning
+    on one core, made a 625-state LAPACK solve 35× slower) and those loaded later will."""
+    if len(os.sched_getaffinity(0)) == 1:
+        pytest.skip("one CPU: pin_to_core leaves the process alone")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", _BLAS_CHILD], capture_output=True, text=True,
+                         check=True, env=env)  # fmt: skip
+    cpu, rest = out.stdout.split(maxsplit=1)
+    assert cpu != "None"
+    assert rest.split() == ["[1]", "1"]

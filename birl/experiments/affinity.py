@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 
 __all__ = [
+    "BLAS_VARIABLES",
     "LOCAL_WORKER_VARIABLE",
     "PIN_VARIABLE",
     "pin_local_dask_worker",
@@ -28,6 +29,9 @@ __all__ = [
     "pin_to_core",
     "pinning_enabled",
 ]
+
+BLAS_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""Thread counts :func:`pin_to_core` sets to 1 (BLAS libraries read them when they load)."""
 
 PIN_VARIABLE = "BIRL_PIN_WORKERS"
 """Environment variable: ``0`` (or ``false``/``no``/``off``) keeps the workers unpinned."""
@@ -50,8 +54,10 @@ def pin_to_core(index: int) -> int | None:
     turned off, one CPU only, or no ``sched_setaffinity`` on this platform).
 
     Call it before the process's first JAX computation, so that XLA sizes its thread pool
-    for one CPU; threads started later inherit the affinity. A second call does nothing and
-    returns the CPU of the first.
+    for one CPU; threads started later inherit the affinity. BLAS and LAPACK get one thread
+    too (:data:`BLAS_VARIABLES` and ``threadpoolctl``): more threads than CPUs make OpenBLAS
+    35× slower on a 625-state solve. A second call does nothing and returns the CPU of the
+    first.
 
     >>> pin_to_core(-1)
     Traceback (most recent call last):
@@ -78,8 +84,26 @@ def pin_to_core(index: int) -> int | None:
             os.sched_setaffinity(tid, {cpu})
         except OSError:  # a thread that ended meanwhile
             continue
+    _one_blas_thread()
     _pinned = cpu
     return cpu
+
+
+def _one_blas_thread():
+    """One BLAS/LAPACK thread, for the libraries loaded now and those loaded later.
+
+    OpenBLAS sizes its pool from the machine's CPUs when it loads, not from the affinity,
+    and its threads spin while they wait: pinned to one core with two of them, a 625 × 625
+    ``jnp.linalg.solve`` (LAPACK, as in policy iteration) took 177 ms against 5.1 ms with
+    one thread, on this 2-core machine. The environment variables cover libraries not yet
+    loaded; ``threadpoolctl`` those already loaded (numpy's and scipy's OpenBLAS)."""
+    for var in BLAS_VARIABLES:
+        os.environ[var] = "1"
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # an optional speed-up only
+        return
+    threadpool_limits(limits=1, user_api="blas")
 
 
 def pin_local_dask_worker() -> int | None:

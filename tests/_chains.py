@@ -23,11 +23,23 @@ def tabular_instance(seed=0, num_demos=20, alpha=2.0, features=None):
 
 
 def run_chain(
-    problem, demos, *, key=0, warmup=1000, draws=20000, chains=2, step=0.5, adapt=False, **kw
+    problem,
+    demos,
+    *,
+    key=0,
+    warmup=1000,
+    draws=20000,
+    chains=2,
+    step=0.5,
+    adapt=False,
+    solver=None,
+    **kw,
 ):
-    """``MCMC(PolicyWalk(birl_model, ExactSolver()))`` run sequentially, no progress bar."""
+    """``MCMC(PolicyWalk(birl_model, solver))`` run sequentially, no progress bar (``solver``
+    defaults to ``ExactSolver()``)."""
+    solver = ExactSolver() if solver is None else solver
     mcmc = MCMC(
-        PolicyWalk(birl_model, solver=ExactSolver(), step_size=step, adapt_step_size=adapt),
+        PolicyWalk(birl_model, solver=solver, step_size=step, adapt_step_size=adapt),
         num_warmup=warmup,
         num_samples=draws,
         num_chains=chains,

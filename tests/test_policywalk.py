@@ -37,8 +37,11 @@ def test_chain_matches_enumerated_posterior_on_tabular_mdp():
 
 
 @pytest.mark.slow
-def test_chain_matches_enumerated_posterior_on_2x2_objectworld():
+@pytest.mark.parametrize("max_switches", [None, 1], ids=["default", "folding"])
+def test_chain_matches_enumerated_posterior_on_2x2_objectworld(max_switches):
     # 2×2 thesis Object-World: 4 states, K = 8 candidates, step 0.5 → 5⁴ = 625 lattice points.
+    # max_switches=1: every re-solve of more than one switch folds its correction into the
+    # inverse, and a rejected one recomputes it on commit.
     from birl.domains import objectworld
 
     world = objectworld.thesis(n=2, num_colour1=1, num_colour2=1, num_candidates=8, seed=3)
@@ -46,7 +49,8 @@ def test_chain_matches_enumerated_posterior_on_2x2_objectworld():
     kw = dict(prior="uniform", r_max=1.0, alpha=3.0)
     post = enumerate_posterior(birl_model, world.problem, demos, step_size=0.5, **kw)
     assert post.rewards.shape == (625, 4)
-    mcmc = run_chain(world.problem, demos, draws=60000, **kw)
+    solver = ExactSolver(max_switches=max_switches)
+    mcmc = run_chain(world.problem, demos, draws=60000, solver=solver, **kw)
     emp = empirical_marginals(mcmc.get_samples()["reward"], post.values)
     tv = 0.5 * np.abs(emp - post.marginals()).sum(1)
     assert np.all(tv <= 0.03), tv
@@ -77,6 +81,44 @@ def test_incremental_solver_stays_optimal(rng):
         np.testing.assert_allclose(state.value, v_ref, atol=2e-4)
         np.testing.assert_allclose(q, q_ref, atol=2e-4)
     assert calls > 10  # the test did exercise re-solves
+
+
+@pytest.mark.parametrize("cap", [1, 2])
+def test_folded_switches_keep_the_solver_exact(rng, cap):
+    """A re-solve of more switches than the low-rank cap folds its correction into the
+    inverse and goes on; rejected, the kept policy's inverse is recomputed. Along a chain of
+    big moves, half of them rejected, the kept state and every proposal's Q equal a fresh
+    solve."""
+    from birl.models.mdp import policy_inverse
+
+    t = rng.dirichlet(np.full(12, 0.3), size=(12, 4))
+    problem = Problem.from_tabular(t, gamma=0.95)
+    solver = ExactSolver(max_switches=cap, refresh_every=10**6)
+    reward = jnp.zeros(12)
+    state = solver.init(problem, reward)
+
+    def step(st, r, j, d, accept):
+        prop, q, info = solver.propose(problem, st, r, j, d)
+        return solver.commit(problem, st, prop, r, accept), q, info, prop.folded
+
+    propose = jax.jit(step)
+    reference = jax.jit(lambda r: (policy_iteration(problem, r)[1], optimal_q(problem, r)))
+    folded = {True: 0, False: 0}
+    for _ in range(200):
+        j = int(rng.integers(12))
+        d = float(rng.choice([-1.0, 1.0]))
+        new = reward.at[j].add(d)
+        accept = bool(rng.random() < 0.5)
+        state, q, info, was_folded = propose(state, new, j, d, jnp.array(accept))
+        np.testing.assert_allclose(q, reference(new)[1], atol=2e-4)
+        if accept:
+            reward = new
+        folded[accept] += int(was_folded)
+        v_ref, _ = reference(reward)
+        np.testing.assert_allclose(state.value, v_ref, atol=2e-4)
+        m_ref = policy_inverse(problem, state.policy)
+        np.testing.assert_allclose(state.inverse, m_ref, atol=2e-4)
+    assert folded[True] > 0 and folded[False] > 0  # both paths were exercised
 
 
 def test_same_key_gives_identical_draws():

@@ -16,7 +16,10 @@ PolicyWalk fast:
   A stale policy is re-solved, warm-started, by greedy switches — the single
   ``(s, k)`` with the largest advantage each time — until no advantage exceeds the tolerance.
   Each switch strictly improves ``V`` (policy improvement theorem), so the loop ends at an
-  optimal policy; after ``max_switches`` it falls back to full policy iteration.
+  optimal policy. The switches of a proposal are carried as a low-rank correction
+  ``M + U W`` of up to ``max_switches`` terms; a proposal that needs more folds the
+  correction into ``M`` (one (S × r)·(r × S) product) and goes on, and if it is then
+  rejected the inverse of the kept policy is recomputed from scratch on commit.
 
 ``M`` is refreshed from scratch every ``refresh_every`` updates, which bounds the float32
 drift of the incremental updates.
@@ -85,10 +88,14 @@ class ExactProposal(NamedTuple):
     ``x @ wᵀ`` on an (S, r) array)."""
     rank: jax.Array
     """() int32 — switches in the correction (columns of u, rows of w in use)."""
-    refactor: jax.Array
-    """() bool — the switches overflowed ``r``: recompute the inverse on commit."""
+    switches: jax.Array
+    """() int32 — switches made by the proposal (those folded into ``inverse`` included)."""
+    folded: jax.Array
+    """() bool — the correction overflowed ``r`` and was folded into ``inverse``: a rejected
+    proposal then recomputes the kept policy's inverse on commit."""
     inverse: jax.Array
-    """(S, S) — the state's inverse, unchanged, threaded through so XLA never copies it."""
+    """(S, S) — the state's inverse (plus the folded corrections), threaded through so XLA
+    updates it in place and never copies it."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -104,11 +111,12 @@ class ExactSolver:
         An advantage above ``tol`` makes the cached policy stale. Default: 1e-5 in float32,
         1e-10 in float64.
     max_switches : int, optional
-        Greedy switches per re-solve carried as a low-rank correction; past it the re-solve
-        finishes by policy iteration and the inverse is recomputed on commit (O(S³)). Each
-        switch costs O(S·max_switches), so the default grows with the number of states:
-        ``max(32, 16·⌈S/128⌉)`` (32 up to 256 states, 80 at 625), the fastest of the caps
-        measured by ``benchmarks/policywalk.py`` at 100, 256 and 625 states.
+        Greedy switches of a re-solve carried as a low-rank correction before it is folded
+        into the inverse (an O(S²·r) product; a rejected proposal that folded recomputes the
+        inverse on commit, O(S³)). Each switch costs O(S·max_switches), so the default grows
+        with the number of states: ``max(32, 16·⌈S/128⌉)`` (32 up to 256 states, 80 at 625).
+        A re-solve stops after ``4·S + 64`` switches (float32 noise in the advantages of very
+        large rewards could otherwise make greedy switching cycle).
     refresh_every : int
         Incremental updates between recomputations of ``(I − γT_π)⁻¹`` from scratch.
     """
@@ -150,7 +158,8 @@ class ExactSolver:
             u=state.scratch_u,
             w=state.scratch_w,
             rank=jnp.zeros((), jnp.int32),
-            refactor=jnp.array(False),
+            switches=jnp.zeros((), jnp.int32),
+            folded=jnp.array(False),
             inverse=state.inverse,
         )
         best = self._best_switch(prop)
@@ -158,7 +167,7 @@ class ExactSolver:
         # No conditional around the inverse (XLA would copy it): the switch loop simply runs
         # zero times when the policy is still optimal.
         prop = self._improve(problem, prop, reward, best)
-        return prop, self.q_values(problem, prop, reward), SolveInfo(stale, prop.rank)
+        return prop, self.q_values(problem, prop, reward), SolveInfo(stale, prop.switches)
 
     def commit(
         self, problem: Problem, state: ExactPolicyState, prop: ExactProposal, reward, accept
@@ -168,10 +177,11 @@ class ExactSolver:
         Written with loops of data-dependent trip count rather than conditionals, so that XLA
         updates the (S, S) inverse in place instead of copying it every step.
         """
-        rank = jnp.where(accept & ~prop.refactor, prop.rank, 0)
+        accept = jnp.asarray(accept, bool)
+        rank = jnp.where(accept, prop.rank, 0)
         body = lambda i, m: m + jnp.outer(prop.u[:, i], prop.w[i])  # noqa: E731
         inverse = lax.fori_loop(0, rank, body, prop.inverse)
-        count = state.since_refresh + 1 + prop.rank
+        count = state.since_refresh + 1 + prop.switches
         pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
         st = ExactPolicyState(
             pick(prop.policy, state.policy),
@@ -182,13 +192,22 @@ class ExactSolver:
             prop.u,
             prop.w,
         )
-        fresh = accept & (prop.refactor | (count >= self.refresh_every))
-        # A while loop of zero or one iteration: the refresh from scratch, in place.
-        st, _ = lax.while_loop(
-            lambda c: c[1],
-            lambda c: (self._fresh(problem, c[0].policy, reward, scratch=c[0]), jnp.array(False)),
-            (st, fresh),
-        )
+        # From scratch: an accepted proposal after ``refresh_every`` updates (the policy and
+        # values of ``reward``), or a rejected one that folded its switches into the inverse
+        # (the kept policy's inverse; its values are those of the state, unchanged).
+        fresh = (accept & (count >= self.refresh_every)) | (~accept & prop.folded)
+
+        def refresh(c):
+            st = c[0]
+            m = policy_inverse_by_blocks(problem, st.policy)
+            v = jnp.where(accept, m @ reward, st.value)
+            future = jnp.where(accept, problem.gamma * problem.expect(v), st.future)
+            zero = jnp.zeros((), jnp.int32)
+            st = st._replace(value=v, inverse=m, future=future, since_refresh=zero)
+            return st, jnp.array(False)
+
+        # A while loop of zero or one iteration: the refresh, in place.
+        st, _ = lax.while_loop(lambda c: c[1], refresh, (st, fresh))
         return st
 
     def shift(self, problem: Problem, state: ExactPolicyState, c):
@@ -223,46 +242,52 @@ class ExactSolver:
         s = jnp.argmax(rows)
         return rows[s], s, jnp.argmax(adv[s]).astype(jnp.int32)
 
-    def _fresh(self, problem, policy, reward, m=None, scratch=None) -> ExactPolicyState:
-        """The state of ``policy`` from scratch. Inside the compiled step the inverse is built
-        by :func:`~birl.models.mdp.policy_inverse_by_blocks` (row-major, no LAPACK), so that
-        the loop-carried inverse keeps one layout and is never copied to convert it; the work
-        space is taken from ``scratch`` (a state) when given, else zeros."""
-        if m is None:
-            m = policy_inverse_by_blocks(problem, policy)
+    def _fresh(self, problem, policy, reward, m) -> ExactPolicyState:
+        """The state of ``policy`` with the inverse ``m``, its values computed from scratch
+        and a zeroed work space (``init``; inside the compiled step ``commit`` refreshes the
+        inverse by :func:`~birl.models.mdp.policy_inverse_by_blocks`: row-major, no LAPACK, so
+        that the loop-carried inverse keeps one layout and is never copied to convert it)."""
         v = m @ reward
-        if scratch is None:
-            n, r = problem.num_states, self._cap(problem)
-            su, sw = jnp.zeros((n, r), v.dtype), jnp.zeros((r, n), v.dtype)
-        else:
-            su, sw = scratch.scratch_u, scratch.scratch_w
+        n, r = problem.num_states, self._cap(problem)
         return ExactPolicyState(
             policy.astype(jnp.int32),
             v,
             m,
             problem.gamma * problem.expect(v),
             jnp.zeros((), jnp.int32),
-            su,
-            sw,
+            jnp.zeros((n, r), v.dtype),
+            jnp.zeros((r, n), v.dtype),
         )
 
     def _improve(self, problem: Problem, prop: ExactProposal, reward, best):
         """Greedy single-state switches on the corrected inverse ``M + U W``, starting from
         ``best`` (:meth:`_best_switch` of ``prop``); each switch finds the next one, so the
-        advantages are computed once per switch."""
+        advantages are computed once per switch. A full correction is folded into ``M``
+        before the next switch."""
         gamma, tol = problem.gamma, self._tol(reward)
         cap = self._cap(problem)
+        limit = 4 * problem.num_states + 64
+        live = jnp.arange(cap)
 
         def cond(c):
             p, (adv, _, _) = c
-            return (adv > tol) & (p.rank < cap)
+            return (adv > tol) & (p.switches < limit)
 
         def body(c):
             p, (_, s, k) = c
+            p = fold(p)
             p = switch(p, s, k)
             return p, self._best_switch(p)
 
-        live = jnp.arange(cap)
+        def fold(p):
+            # A while loop of zero or one iteration (not a conditional): ``M`` in place.
+            def apply(c):
+                q = c[0]
+                zero, yes = jnp.zeros((), jnp.int32), jnp.array(True)
+                return q._replace(inverse=q.inverse + q.u @ q.w, rank=zero, folded=yes), ~yes
+
+            p, _ = lax.while_loop(lambda c: c[1], apply, (p, p.rank >= cap))
+            return p
 
         def switch(p, s, k):
             old, m0 = p.policy[s], p.inverse
@@ -284,23 +309,8 @@ class ExactSolver:
                 u=p.u.at[:, p.rank].set(jnp.where(ok, u_new, 0.0)),
                 w=p.w.at[p.rank].set(jnp.where(ok, w_new, 0.0)),
                 rank=p.rank + 1,
+                switches=p.switches + 1,
             )
 
-        p, (adv, _, _) = lax.while_loop(cond, body, (prop, best))
-
-        def finish(p):  # overflow: finish by policy iteration, recompute the inverse on commit
-            policy, value, _ = policy_iteration(problem, reward, p.policy)
-            return p._replace(
-                policy=policy,
-                value=value,
-                future=gamma * problem.expect(value),
-                refactor=jnp.array(True),
-            )
-
-        # A while loop of zero or one iteration rather than a conditional (see ``propose``).
-        p, _ = lax.while_loop(
-            lambda c: c[1],
-            lambda c: (finish(c[0]), jnp.array(False)),
-            (p, adv > tol),
-        )
+        p, _ = lax.while_loop(cond, body, (prop, best))
         return p

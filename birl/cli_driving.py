@@ -394,8 +394,14 @@ def carfollowing_crossvalidate(
         1, min=1, metavar="N", help="folds fitted at once (processes; results do not change)"
     ),
     progress: bool = typer.Option(True, help="show a progress bar while sampling"),
+    resume: bool = typer.Option(
+        True, help="load the folds an earlier run of the same inputs finished (job.json)"
+    ),
 ):
-    """K-fold cross-validation over pairs: each pair scored by a fit that never saw it."""
+    """K-fold cross-validation over pairs: each pair scored by a fit that never saw it.
+
+    A killed run goes on: the folds it finished are loaded and scored again, not fitted
+    (``--no-resume`` fits every fold)."""
     from birl.experiments.carfollowing import crossvalidate_carfollowing
     from birl.experiments.carfollowing_features import DEFAULT_FEATURES
     from birl.experiments.driving import DrivingBIRLConfig, thinning_for
@@ -410,7 +416,8 @@ def carfollowing_crossvalidate(
                                  nuts_samples=nuts_samples)  # fmt: skip
         feature_config = DEFAULT_FEATURES if features else None
         result = crossvalidate_carfollowing(out, pairs=pairs, folds=folds, seed=seed, birl=birl,
-                                            workers=workers, features=feature_config)  # fmt: skip
+                                            workers=workers, features=feature_config,
+                                            resume=resume)  # fmt: skip
     cols = ["method", "mean_rmse_gap_m", "median_rmse_gap_m", "mean_rmse_speed_mps",
             "collisions", "closer_than_idm", "wilcoxon_p_gap_vs_idm"]  # fmt: skip
     print(result.summary[cols].to_string(index=False, float_format=lambda x: f"{x:.3g}"))

@@ -506,6 +506,43 @@ def test_crossvalidation_scores_every_pair_once(tmp_path):
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "w2" / "metrics.csv"), m)
 
 
+@pytest.mark.slow
+def test_a_rerun_crossvalidation_loads_its_finished_folds(tmp_path, monkeypatch):
+    """A fold that finished (``job.json`` of the same inputs beside its fit) is loaded and
+    scored again, not fitted: a killed run goes on. A fold without it, or a run of other
+    inputs or with ``resume=False``, is fitted."""
+    import birl.experiments.carfollowing as cf
+    from birl.experiments.driving import DrivingBIRLConfig
+
+    df = few_pairs(4, seconds=15.0)
+    birl = DrivingBIRLConfig(**TINY, predictive_draws=0, progress=False)
+    kw = dict(pairs=df, folds=2, birl=birl, idm_starts=1, idm_max_nfev=5, features=None)
+    fitted = []
+    real_fit = cf.fit_carfollowing
+    monkeypatch.setattr(
+        cf, "fit_carfollowing", lambda *a, **k: fitted.append(1) or real_fit(*a, **k)
+    )
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):
+        cf.crossvalidate_carfollowing(tmp_path, **kw)
+    first = pd.read_csv(tmp_path / "metrics.csv")
+    assert len(fitted) == 2 and (tmp_path / "fold-1" / "job.json").is_file()
+    with pytest.warns(UserWarning, match="fold-1: BIRL chains NOT CONVERGED"):
+        cf.crossvalidate_carfollowing(tmp_path, **kw)  # both folds loaded, still unconverged
+    assert len(fitted) == 2
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "metrics.csv"), first)
+    (tmp_path / "fold-1" / "job.json").unlink()  # as if killed before fold 1 finished
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):
+        cf.crossvalidate_carfollowing(tmp_path, **kw)
+    assert len(fitted) == 3
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "metrics.csv"), first)
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):
+        cf.crossvalidate_carfollowing(tmp_path, **kw, resume=False)
+    assert len(fitted) == 5
+    with pytest.warns(UserWarning, match="NOT CONVERGED"):
+        cf.crossvalidate_carfollowing(tmp_path, **{**kw, "idm_starts": 2})  # other inputs
+    assert len(fitted) == 7
+
+
 def test_driving_birl_config_checks():
     from birl.experiments.driving import DrivingBIRLConfig, thinning_for
 

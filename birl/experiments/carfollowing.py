@@ -65,6 +65,7 @@ from birl.experiments.carfollowing_features import (
     FeatureFollower,
     fit_feature_follower,
 )
+from birl.experiments.carfollowing_resume import job_signature, mark_fold, saved_fold
 from birl.experiments.driving import BIRL_METHODS, BIRLFit, DrivingBIRLConfig, fit_birl
 from birl.inference.converge import NotConvergedWarning
 
@@ -401,6 +402,7 @@ def run_carfollowing(
     idm_max_nfev: int = 60,
     figure_pairs: int = 4,
     features: FeatureBIRLConfig | None = DEFAULT_FEATURES,
+    fit: CarFollowingFit | None = None,
 ) -> CarFollowingResult:
     """Fit on training pairs, save the fit, score it on test pairs; write the outputs.
 
@@ -442,8 +444,10 @@ def run_carfollowing(
             UserWarning,
             stacklevel=2,
         )
-    fit = fit_carfollowing(train_df, seed=seed, config=config, birl=birl, idm_starts=idm_starts,
-                           idm_max_nfev=idm_max_nfev, features=features)  # fmt: skip
+    if fit is None:  # else a saved fit of these inputs (a resumed cross-validation fold)
+        fit = fit_carfollowing(train_df, seed=seed, config=config, birl=birl,
+                               idm_starts=idm_starts, idm_max_nfev=idm_max_nfev,
+                               features=features)  # fmt: skip
     t_fit = time.perf_counter()
     save_fit(fit, out)
     metrics, sims, episodes = evaluate_fit(fit, test_df)
@@ -497,9 +501,27 @@ def evaluate_carfollowing(fit_dir, pairs, out_dir, *, figure_pairs: int = 4) -> 
     )
 
 
-def _run_fold(job: dict) -> CarFollowingResult:
-    """One cross-validation fold in a worker process (:func:`crossvalidate_carfollowing`)."""
-    return run_carfollowing(**job)
+def _run_fold(job: dict, signature: str, resume: bool) -> CarFollowingResult:
+    """One cross-validation fold, maybe in a worker process: a finished fold of the same
+    inputs is loaded and scored again (:mod:`birl.experiments.carfollowing_resume`)."""
+    saved = saved_fold(job["out_dir"], signature, load_fit) if resume else None
+    result = run_carfollowing(**job, fit=saved)
+    mark_fold(job["out_dir"], signature)
+    if saved is not None:  # a fit warns when it ends unconverged; a loaded one warns here
+        _warn_unconverged(Path(job["out_dir"]).name, result)
+    return result
+
+
+def _warn_unconverged(fold: str, result: CarFollowingResult):
+    c = result.fit.birl.convergence or {}
+    if not c.get("converged", False):
+        warnings.warn(
+            f"{fold}: BIRL chains NOT CONVERGED: worst R-hat {c.get('rhat_max', np.nan):.3f}, "
+            f"minimum bulk ESS {c.get('ess_bulk_min', np.nan):.0f}; the fold's BIRL figures "
+            "are not a converged posterior",
+            NotConvergedWarning,
+            stacklevel=3,
+        )
 
 
 def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int = 0,
@@ -507,7 +529,7 @@ def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int
                                birl: DrivingBIRLConfig | None = None, idm_starts: int = 6,
                                idm_max_nfev: int = 60, workers: int = 1,
                                features: FeatureBIRLConfig | None = DEFAULT_FEATURES,
-                               ) -> CarFollowingResult:  # fmt: skip
+                               resume: bool = True) -> CarFollowingResult:  # fmt: skip
     """K-fold cross-validation over pairs: every pair is scored once, by a fit that never saw it.
 
     The pair ids are cut into ``folds`` groups by a seeded permutation; fold ``k`` trains on
@@ -516,6 +538,8 @@ def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int
     (:mod:`birl.experiments.affinity`); folds are seeded ``seed + k``, whatever ``workers``.
     ``out_dir/metrics.csv`` pools the folds' test metrics (a ``fold`` column added) and
     ``out_dir/summary.csv`` summarises them over all pairs (:func:`summarise_metrics`).
+    With ``resume`` a fold that finished in an earlier run of the same inputs is loaded and
+    only scored again (:mod:`birl.experiments.carfollowing_resume`), so a killed run goes on.
     """
     df = _pairs(pairs, "pairs")
     ids = sorted(df["pair_id"].unique().tolist())
@@ -531,8 +555,9 @@ def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int
                          test=df.loc[df["pair_id"].isin(test_ids)], seed=seed + k,
                          config=config, birl=birl, idm_starts=idm_starts,
                          idm_max_nfev=idm_max_nfev, features=features))  # fmt: skip
+    signatures = [job_signature(job, FIT_FORMAT) for job in jobs]
     if workers == 1 or len(jobs) == 1:
-        results = [run_carfollowing(**job) for job in jobs]
+        results = [_run_fold(job, sig, resume) for job, sig in zip(jobs, signatures)]
     else:
         for job in jobs:  # the worker processes fill the cores: no NUTS threads inside them
             job["birl"] = dataclasses.replace(job["birl"] or DrivingBIRLConfig(),
@@ -540,19 +565,11 @@ def crossvalidate_carfollowing(out_dir, *, pairs=None, folds: int = 5, seed: int
         spawn = multiprocessing.get_context("spawn")  # not fork: XLA's threads do not survive it
         pool_kw = dict(mp_context=spawn, initializer=pin_next_core, initargs=(spawn.Value("i", 0),))
         with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), **pool_kw) as pool:
-            futures = [pool.submit(_run_fold, job) for job in jobs]
+            futures = [pool.submit(_run_fold, job, sig, resume)
+                       for job, sig in zip(jobs, signatures)]  # fmt: skip
             results = [f.result() for f in futures]
         for k, res in enumerate(results):  # a worker's warnings do not reach this process
-            c = res.fit.birl.convergence or {}
-            if not c.get("converged", False):
-                warnings.warn(
-                    f"fold {k}: BIRL chains NOT CONVERGED: worst R-hat "
-                    f"{c.get('rhat_max', np.nan):.3f}, minimum bulk ESS "
-                    f"{c.get('ess_bulk_min', np.nan):.0f}; the fold's BIRL figures are not a "
-                    "converged posterior",
-                    NotConvergedWarning,
-                    stacklevel=2,
-                )
+            _warn_unconverged(f"fold-{k}", res)
     tables = [res.metrics.assign(fold=k) for k, res in enumerate(results)]
     metrics = pd.concat(tables, ignore_index=True)
     summary = summarise_metrics(metrics)

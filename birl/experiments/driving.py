@@ -90,8 +90,8 @@ class DrivingBIRLConfig(BIRLConfig):
     shift_move: bool = True
     converge: bool = True
     max_switches: int = 128
-    """:class:`~birl.inference.ExactSolver`'s greedy switches per re-solve before it falls back
-    to policy iteration."""
+    """:class:`~birl.inference.ExactSolver`'s greedy switches held as a low-rank correction
+    before a re-solve folds them into the inverse."""
     predictive_draws: int = 100
     """Posterior draws (evenly spaced over all chains) the predictive policy averages; 0: none."""
     sampler: str = "policywalk"

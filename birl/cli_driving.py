@@ -401,7 +401,7 @@ def carfollowing_crossvalidate(
     """K-fold cross-validation over pairs: each pair scored by a fit that never saw it.
 
     A killed run goes on: the folds it finished are loaded and scored again, not fitted
-    (``--no-resume`` fits every fold)."""
+    (--no-resume fits every fold)."""
     from birl.experiments.carfollowing import crossvalidate_carfollowing
     from birl.experiments.carfollowing_features import DEFAULT_FEATURES
     from birl.experiments.driving import DrivingBIRLConfig, thinning_for

@@ -306,3 +306,17 @@ def test_committed_table61_has_every_method_on_every_setting_times_100_trials():
         assert seeds.world_seed == row.world_seed
     # one world per (setting, trial), whichever run folder the method came from
     assert (trials.groupby(["setting", "trial"])["world_seed"].nunique() == 1).all()
+
+
+def test_the_fold_signature_covers_the_package_sources(monkeypatch):
+    """A fold fitted by other code (another source digest) has another signature."""
+    import pandas as pd
+
+    from birl.experiments import carfollowing_resume as cr
+
+    df = pd.DataFrame({"pair_id": [1, 1], "gap_m": [10.0, 9.5]})
+    job = dict(train=df, test=df, seed=0)
+    a = cr.job_signature(job, "f/1")
+    assert len(cr.source_digest()) == 64
+    monkeypatch.setattr(cr, "source_digest", lambda: "0" * 64)
+    assert cr.job_signature(job, "f/1") != a

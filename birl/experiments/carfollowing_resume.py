@@ -4,16 +4,17 @@ A 5-fold ``birl carfollowing crossvalidate`` takes about half an hour on two cor
 all of it the fits. When a fold finishes, :func:`mark_fold` writes ``job.json`` beside its
 saved fit: a signature of everything the fold's fit depends on — the training and test
 pairs (their values), the seed, the configurations (the NUTS chain method aside: it does
-not change a draw) and the package's version and fit format. A later run into the same
-folder (:func:`saved_fold`) loads the fit of every fold whose signature matches and only
-scores it again; a fold killed before it finished, or one of other inputs, is fitted. Pass
-``resume=False`` (``--no-resume``) to fit every fold again, e.g. after changing the code
-without changing the version.
+not change a draw), the package's version and fit format, and a digest of the package's
+sources (so a fold fitted by other code is fitted again). A later run into the same folder
+(:func:`saved_fold`) loads the fit of every fold whose signature matches and only scores it
+again; a fold killed before it finished, or one of other inputs, is fitted. Pass
+``resume=False`` (``--no-resume``) to fit every fold again.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import sys
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import pandas as pd
 
-__all__ = ["JOB_FILE", "job_signature", "mark_fold", "saved_fold"]
+__all__ = ["JOB_FILE", "job_signature", "mark_fold", "saved_fold", "source_digest"]
 
 JOB_FILE = "job.json"
 """The signature file a finished fold leaves in its folder."""
@@ -38,9 +39,21 @@ def _config_repr(cfg) -> str:
     return repr(cfg)
 
 
+@functools.lru_cache(maxsize=1)
+def source_digest() -> str:
+    """SHA-256 of the package's Python sources (every ``birl/**/*.py``, by relative path),
+    so that a fold fitted by other code is never loaded."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
+
+
 def job_signature(job: dict, fit_format: str) -> str:
     """SHA-256 of a fold's inputs (``train``, ``test``, ``seed``, the configurations, the IDM
-    settings) with the package's version and the saved fits' ``fit_format``.
+    settings) with the package's version, its sources (:func:`source_digest`) and the saved
+    fits' ``fit_format``.
 
     >>> import pandas as pd
     >>> df = pd.DataFrame({"pair_id": [1, 1], "gap_m": [10.0, 9.5]})
@@ -51,7 +64,7 @@ def job_signature(job: dict, fit_format: str) -> str:
     """
     from birl import __version__
 
-    h = hashlib.sha256(f"{__version__}|{fit_format}".encode())
+    h = hashlib.sha256(f"{__version__}|{fit_format}|{source_digest()}".encode())
     for key in sorted(job):
         value = job[key]
         if key == "out_dir":

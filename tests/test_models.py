@@ -233,35 +233,13 @@ def test_model_rejects_bad_hyperparameters():
         log_density(birl_model, (np.ones(3), d), {}, r)
 
 
-@pytest.mark.parametrize("sparse", [False, True], ids=["dense", "neighbourhoods"])
-def test_policy_inverse_by_rows_matches_lapack(sparse):
-    """The row-by-row Sherman–Morrison inverse equals ``inv(I − γT_π)`` (float64 reference)."""
-    from birl.domains import objectworld
-    from birl.models.mdp import policy_inverse, policy_inverse_by_rows
-
-    if sparse:
-        problem = objectworld.levine(n=8, determinism=0.7, seed=0).problem
-    else:
-        rng = np.random.default_rng(3)
-        t = rng.dirichlet(np.ones(6), size=(6, 3))  # every row dense
-        problem = Problem.from_tabular(t, gamma=0.95)
-    n = problem.num_states
-    assert problem._dense is not sparse
-    policy = jnp.asarray(np.random.default_rng(0).integers(problem.num_actions, size=n))
-    t_pi = np.asarray(problem.transition, np.float64)[np.arange(n), np.asarray(policy)]
-    exact = np.linalg.inv(np.eye(n) - problem.gamma * t_pi)
-    by_rows = np.asarray(jax.jit(policy_inverse_by_rows, static_argnums=0)(problem, policy))
-    np.testing.assert_allclose(by_rows, exact, rtol=0, atol=2e-5 * np.abs(exact).max())
-    np.testing.assert_allclose(by_rows, np.asarray(policy_inverse(problem, policy)), atol=1e-4)
-
-
 @pytest.mark.parametrize("block", [1, 3, 4, 32], ids=["b1", "b3-overlap", "b4", "b-over-S"])
 @pytest.mark.parametrize("sparse", [False, True], ids=["dense", "neighbourhoods"])
 def test_policy_inverse_by_blocks_matches_lapack(sparse, block):
     """The blocked Woodbury inverse equals ``inv(I − γT_π)`` for blocks that divide S, that
     do not (the last block overlaps the one before), of one row and larger than S."""
     from birl.domains import objectworld
-    from birl.models.mdp import policy_inverse_by_blocks
+    from birl.models.mdp import policy_inverse, policy_inverse_by_blocks
 
     if sparse:
         problem = objectworld.levine(n=5, determinism=0.7, seed=0).problem  # S = 25
@@ -275,6 +253,7 @@ def test_policy_inverse_by_blocks_matches_lapack(sparse, block):
     fn = jax.jit(lambda pol: policy_inverse_by_blocks(problem, pol, block))
     got = np.asarray(fn(policy))
     np.testing.assert_allclose(got, exact, rtol=0, atol=2e-5 * np.abs(exact).max())
+    np.testing.assert_allclose(got, np.asarray(policy_inverse(problem, policy)), atol=1e-4)
 
 
 def test_gauss_jordan_golden():

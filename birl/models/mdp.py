@@ -53,7 +53,7 @@ def policy_inverse(problem: Problem, policy):
     """``(I − γ T_π)⁻¹`` of shape (S, S).
 
     Computed as ``inv(Aᵀ)ᵀ`` by LAPACK. Inside a compiled loop that carries the inverse, use
-    :func:`policy_inverse_by_rows` instead: LAPACK's layout constraint then fixes the carried
+    :func:`policy_inverse_by_blocks` instead: LAPACK's layout constraint then fixes the carried
     array's layout, and XLA converts it with full copies on every iteration.
     """
     n = problem.num_states
@@ -61,47 +61,24 @@ def policy_inverse(problem: Problem, policy):
     return jnp.linalg.inv(a.T).T
 
 
-def policy_inverse_by_rows(problem: Problem, policy):
-    """``(I − γ T_π)⁻¹`` built row by row with Sherman–Morrison, in plain JAX (no LAPACK).
-
-    Starting from ``M = I``, row ``s`` of ``A = I − γ T_π`` is put in place by the rank-1
-    update ``M ← M − (M e_s)(dᵀ M) / (1 + dᵀ M e_s)`` with ``d = −γ T[s, π(s)]``. Every
-    intermediate matrix (rows of ``A`` over rows of ``I``) is strictly row diagonally dominant
-    (``1 − γ T_ss > γ Σ_{s'≠s} T_ss'``), so no pivoting is needed and the denominators stay
-    away from 0; the accuracy matches LU (≈1e-6 relative in float32 at S = 625).
-
-    Cost: ``S`` outer-product updates of an (S, S) array in place, about 3× the LAPACK
-    inverse. It exists for compiled loops: LAPACK's column-major result fixes the layout of
-    the loop-carried inverse, and XLA then converts that layout with full copies every
-    iteration of the loop around it; this version keeps the inverse row-major throughout.
-    """
-    n, g = problem.num_states, problem.gamma
-    policy = jnp.asarray(policy, jnp.int32)
-
-    def body(s, m):
-        d_m = -g * problem.row_difference_dot(s, policy[s], None, m)
-        # Column s by a product with e_s, not a slice: a slice would be fused into the
-        # update, which then cannot overwrite ``m`` in place (XLA would write a new (S, S)
-        # array and copy it back, every iteration).
-        m_s = m @ (jnp.arange(n) == s).astype(m.dtype)
-        return m - jnp.outer(m_s / (1.0 + d_m[s]), d_m)
-
-    return lax.fori_loop(0, n, body, jnp.eye(n, dtype=problem.transition.dtype))
-
-
 def policy_inverse_by_blocks(problem: Problem, policy, block: int = 32):
     """``(I − γ T_π)⁻¹`` built ``block`` rows at a time (Woodbury), in plain JAX (no LAPACK).
 
-    The blocked form of :func:`policy_inverse_by_rows`: starting from ``M = I``, the rows
-    ``J`` of ``A = I − γ T_π`` are put in place together by
+    Starting from ``M = I``, the rows ``J`` of ``A = I − γ T_π`` are put in place together by
 
         M ← M − (M E_J) (I + D_Jᵀ M E_J)⁻¹ (D_Jᵀ M),    D_Jᵀ = −γ T_π[J],
 
-    one (S × b)·(b × S) matrix product per block instead of ``b`` outer products (4× faster
-    at S = 625, b = 32). The small system is solved by :func:`_gauss_jordan` (no LAPACK call
-    anywhere: the result keeps the row-major layout of a loop-carried inverse, see
-    :func:`policy_inverse_by_rows`). The last block ends at row ``S``; rows it shares with
-    the block before contribute nothing (their ``d`` is masked to 0).
+    one (S × b)·(b × S) matrix product per block (``block=1`` is row-by-row Sherman–Morrison;
+    32 rows at a time was 2.5× faster at S = 256 and 1.8× at S = 625). Every intermediate
+    matrix (rows of ``A`` over rows of ``I``) is strictly row diagonally dominant
+    (``1 − γ T_ss > γ Σ_{s'≠s} T_ss'``), so the small system needs no pivoting
+    (:func:`_gauss_jordan`); the accuracy matches LU (≈5e-7 relative in float32 at S = 625).
+    The last block ends at row ``S``; rows it shares with the block before contribute
+    nothing (their ``d`` is masked to 0).
+
+    It exists for compiled loops: LAPACK's column-major result fixes the layout of a
+    loop-carried inverse, and XLA then converts that layout with full copies every iteration
+    of the loop around it; with no LAPACK call the inverse stays row-major throughout.
     """
     n, g = problem.num_states, problem.gamma
     b = max(1, min(int(block), n))
@@ -129,8 +106,7 @@ def _gauss_jordan(c, y):
 
     For :func:`policy_inverse_by_blocks`: the leading minors of ``c = I + D_Jᵀ M E_J`` are
     ratios of determinants of strictly row diagonally dominant matrices (the rows of the
-    block put in place one at a time), so no pivot is 0, and the elimination is the one of
-    :func:`policy_inverse_by_rows` restricted to the block.
+    block put in place one at a time), so no pivot is 0.
     """
     b = c.shape[0]
     aug = jnp.concatenate([c, y], axis=1)
